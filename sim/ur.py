@@ -38,11 +38,15 @@ the coil into the head reads + along tool +z, the sign of the ``force_mode`` wre
   move's acceleration). ``speed_stop``/``stop_l`` brake at the given deceleration (blocking).
 * **Force mode** (type 2 only; other types return False with the reason in
   :attr:`~TwinRobot.last_error`). In task-frame axes, every period, on compliant axes
-  ``v ← exp(−d·Δt/τ_d)·v + g·Δt·(w_cmd − w_meas)/M`` (d damping, g gain scaling, M the
-  virtual mass or inertia, w_meas the zeroed TCP reading in task axes about the TCP), then
-  clipped to the limits; non-compliant axes are pulled back to the pose held when force mode
-  started (or when the selection changed) with ``hold_time_constant_s``; a deviation beyond
-  the limit is a protective stop. Deviations are ``R_taskᵀ(p − p_hold)`` and
+  the admittance ``M·v̇ = g·(w_cmd − w_meas) − c·v`` with ``c = M·d/τ_d`` (d damping, g gain
+  scaling, M the virtual mass or inertia, τ_d the linear or angular damping time constant,
+  w_meas the zeroed TCP reading in task axes about the TCP) is integrated exactly over the
+  period with the wrench held: ``v ← e^{−cΔt/M}·v + (1 − e^{−cΔt/M})·g·(w_cmd − w_meas)/c``
+  (``Δt/M`` in place of ``(1 − e^{−cΔt/M})/c`` when d = 0), so the terminal speed is
+  ``g·F/c`` whatever Δt, and a heavy damping stays stable; then clipped to the limits;
+  non-compliant axes are pulled back to the pose held when force mode started (or when the
+  selection changed) with ``hold_time_constant_s``; a deviation beyond the limit is a
+  protective stop. Deviations are ``R_taskᵀ(p − p_hold)`` and
   ``R_taskᵀ·rotvec(R·R_holdᵀ)``. The twist is applied at the TCP. speed_l, servo_l and move_l
   are refused during force mode (the twin does not superpose motions); force_mode_stop ends
   it and brakes at ``force_mode_stop_deceleration``; speed_stop/stop_l end it too.
@@ -230,7 +234,10 @@ class TwinRobot:
             t0_s=float(data.time),
         )
         mass, inertia = self._params.virtual_mass_kg, self._params.virtual_inertia_kgm2
-        self._inverse_mass = 1.0 / np.array([mass] * 3 + [inertia] * 3)
+        self._mass = np.array([mass] * 3 + [inertia] * 3)
+        tau_lin = self._params.damping_time_constant_s
+        tau_rot = self._params.angular_damping_time_constant_s
+        self._tau_damping = np.array([tau_lin] * 3 + [tau_rot] * 3)
         self._jac = np.zeros((6, model.nv))
         self._J = self._jac[:, h.arm_qvel]
         self._A = np.zeros((6, 6))
@@ -606,8 +613,16 @@ class TwinRobot:
         self._watchdog_s = math.inf
 
     def _set_damping(self, value: float) -> None:
+        """Per-axis decay and input gain of the exact (zero-order-hold) discretization of
+        ``M·v̇ = g·(w_cmd − w_meas) − c·v``, ``c = M·d/τ_d`` (module docstring)."""
         self._damping = value
-        self._decay = math.exp(-value * self._dt / self._params.damping_time_constant_s)
+        rate = value * self._dt / self._tau_damping  # c·Δt/M per axis
+        self._decay = np.exp(-rate)
+        if value > 0.0:
+            # (1 − e^{−cΔt/M})/c, written so that it tends to Δt/M as d → 0.
+            self._input = -np.expm1(-rate) * self._tau_damping / (self._mass * value)
+        else:
+            self._input = self._dt / self._mass
 
     def _refuse(self, reason: str) -> bool:
         self._last_error = reason
@@ -794,7 +809,7 @@ class TwinRobot:
         error[:3] -= R.T @ w[:3]
         error[3:] -= R.T @ w[3:]
         v *= self._decay
-        v += (self._gain * self._dt) * error * self._inverse_mass
+        v += self._gain * error * self._input
         np.clip(v, -state.limits, state.limits, out=v)
         if state.held:
             tcp = self._h.tcp_site

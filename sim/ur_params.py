@@ -2,8 +2,8 @@
 
 What ``sim.ur.TwinRobot`` needs beyond the MuJoCo scene: the control period, the differential
 IK, the motion tracking, the force-mode admittance and the safety behaviour. Where UR documents
-a value it is cited; the force-mode dynamics are not published, so their defaults are
-**provisional** and are to be identified against the paper (issue 3 item 4). Units SI.
+a value it is cited; the force-mode dynamics are not published, so their defaults were
+identified against the paper's statements as docs/twin.md explains. Units SI.
 
 Script constants (UR-RTDE.md): the ur_rtde control script starts with
 ``force_mode_set_gain_scaling(0.5)`` and ``force_mode_set_damping(0.025)``; the twin starts
@@ -65,17 +65,19 @@ class URControllerParams:
         virtual_mass_kg: force-mode admittance mass [kg] on the linear axes (TWIN-NOTES
             pitfall 1: a massless damper fed by the inertial sensor limit-cycles). It must
             exceed gain_scaling times the coil mass, whose inertia the sensor feeds back.
-            Provisional 10 kg (to be identified).
-        virtual_inertia_kgm2: admittance inertia [kg·m²] on the rotational axes; provisional
-            0.05 kg·m² (to be identified): with the default F/T noise the coil then rocks on
-            the head so that the contact force's standard deviation at 10 N is ~0.7 / 2 / 6 N
-            for the paper's torque gain k_p = 0 / 4 / 10, the trend of the feasibility study
-            (TWIN-NOTES: 0.03 / 2 / 4.5 N without sensor noise); 0.02 gave 8 N at k_p = 4.
-        damping_time_constant_s: τ_d [s] of the force-mode damping: per control period the
-            admittance velocity decays by ``exp(−d·Δt/τ_d)`` for damping ``d``, i.e. a decay
-            rate ``d/τ_d`` (d = 1: ``exp(−Δt/τ_d)`` per period, "decelerates quickly"; d = 0:
-            keeps its speed, UR's wording). Provisional 1 ms (the paper's d = 0.1 gives a
-            10 ms velocity time constant; to be identified).
+            10 kg (docs/twin.md "Identification").
+        virtual_inertia_kgm2: admittance inertia [kg·m²] on the rotational axes; 0.05 kg·m²
+            (docs/twin.md).
+        damping_time_constant_s: τ_d [s] of the linear axes: the damping coefficient is
+            ``c = M·d/τ_d`` for damping ``d`` (d = 1 "decelerates quickly", d = 0 keeps its
+            speed, UR's wording), so the terminal speed is ``g·F/c``. 1 ms: at the paper's
+            d = 0.1, c = 1000 N·s/m (1 mm/s per newton). Identified within bounds
+            (docs/twin.md): heavier damping leaves 5 and 10 N fixed forces unable to seat
+            the coil within SAFETY.md's 2 s at > 10 mm error.
+        angular_damping_time_constant_s: τ_d [s] of the rotational axes (c = I·d/τ_d):
+            0.25 ms, c = 20 N·m·s/rad at d = 0.1. Identified from the paper's E4 (docs/twin.md):
+            at 1 ms and 0.5 ms the torque law at k_p = 4 rocked the coil off the head and the
+            rebound tripped the 45 N abort; at 0.25 ms k_p = 4 is stable and 4.5 rocks more.
         hold_time_constant_s: time constant [s] with which force mode pulls non-compliant
             axes back to the pose held at its start; 20 ms (assumption).
         protective_force_limit_n: TCP force [N] (the F/T reading's magnitude) above which the
@@ -102,6 +104,7 @@ class URControllerParams:
     virtual_mass_kg: float = 10.0
     virtual_inertia_kgm2: float = 0.05
     damping_time_constant_s: float = 1.0e-3
+    angular_damping_time_constant_s: float = 2.5e-4
     hold_time_constant_s: float = 0.02
     protective_force_limit_n: float = 150.0
     protective_stop_unlock_delay_s: float = 5.0
@@ -122,6 +125,7 @@ class URControllerParams:
             "virtual_mass_kg",
             "virtual_inertia_kgm2",
             "damping_time_constant_s",
+            "angular_damping_time_constant_s",
             "hold_time_constant_s",
             "protective_force_limit_n",
         ):

@@ -223,8 +223,9 @@ def test_force_mode_in_free_space_is_capped_by_the_limit_and_holds_other_axes():
     ids=["paper", "just-uploaded"],
 )
 def test_free_space_force_mode_speed_is_the_admittance_terminal_speed(damping, gain):
-    # v = g·Δt·F / (M·(1 − exp(−d·Δt/τ_d))): 5.52 mm/s for the paper's values, 10.25 mm/s for
-    # the script's (a controller that forgets to re-apply 1.0 / 0.1 moves twice as fast).
+    # The exact discretization's terminal speed is g·F/c with c = M·d/τ_d (sim.ur docstring):
+    # 5 mm/s for the paper's values, 10 mm/s for the script's (a controller that forgets to
+    # re-apply 1.0 / 0.1 moves twice as fast).
     params = URControllerParams(ft=NOISELESS)
     robot = robot_at_home(params)
     assert robot.force_mode_set_damping(damping) and robot.force_mode_set_gain_scaling(gain)
@@ -233,11 +234,11 @@ def test_free_space_force_mode_speed_is_the_admittance_terminal_speed(damping, g
     for _ in range(400):
         robot.force_mode(pose0, PAPER_SELECTION, np.array([0, 0, 5.0, 0, 0, 0]), 2, PAPER_LIMITS)
         run(robot, 1)
-    decay = math.exp(-damping * CONTROL_PERIOD_S / params.damping_time_constant_s)
-    expected = gain * CONTROL_PERIOD_S * 5.0 / (params.virtual_mass_kg * (1.0 - decay))
+    c = params.virtual_mass_kg * damping / params.damping_time_constant_s
+    expected = gain * 5.0 / c
     v_tool = rotation_base_tool(robot).T @ robot.tcp_speed()[:3]
     assert v_tool[2] == pytest.approx(expected, rel=0.01)
-    assert expected == pytest.approx(0.00552 if damping == 0.1 else 0.01025, rel=1e-3)
+    assert expected == pytest.approx(0.005 if damping == 0.1 else 0.010, rel=1e-3)
 
 
 def test_force_mode_against_the_head_settles_at_the_commanded_force():
