@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -37,7 +38,11 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if not 0.1 <= args.contact_s <= 60.0:
         parser.error("--contact-s must be in [0.1, 60]")
+    emit(measure(args.contact_s), args.out)
 
+
+def measure(contact_s: float) -> dict[str, Any]:
+    """The figures of one run with ``contact_s`` seconds of force control (module docstring)."""
     twin = Twin()
     twin.run_periods(20)
     setup = ground_truth_setup(twin)
@@ -55,7 +60,7 @@ def main(argv: list[str] | None = None) -> None:
     phases: list[ctl.Phase] = []
     in_force_control = [0]
     last = [time.perf_counter_ns()]
-    contact_cycles = round(args.contact_s / ctl.ControllerParams().period_s)
+    contact_cycles = round(contact_s / ctl.ControllerParams().period_s)
 
     def on_step(t: float, step: ctl.Step) -> None:
         now = time.perf_counter_ns()
@@ -95,7 +100,7 @@ def main(argv: list[str] | None = None) -> None:
         "simulated_s": round(result.cycles * period_us / 1e6, 3),
         "wall_s": round(wall, 3),
     }
-    emit(report, args.out)
+    return report
 
 
 if __name__ == "__main__":

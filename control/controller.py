@@ -4,7 +4,8 @@ Issue 3 item 2. The experiment runner on the twin and the worker process both ca
 :func:`step` every control period; there is no second copy of the law anywhere. Calibration
 and registration happen before the loop and arrive as a :class:`Setup` (``T_base_cam`` from
 control.calibration, the target and keep-out sphere in the head-marker frame from
-control.navigation). :func:`start` plans the approach from the robot's pose; :func:`step`
+control.navigation). :func:`start` plans the approach from the robot's pose (or
+:func:`start_at_contact` begins at phase 4 with the coil already on the head); :func:`step`
 then runs (SPEC §3-§5):
 
 * ``APPROACH`` (phases 1-3): follow the plan with ``speedL`` (plan velocity plus a
@@ -316,6 +317,30 @@ def start(setup: Setup, params: ControllerParams, measurement: Measurement) -> C
         plan=plan,
         plan_t0_s=measurement.t_s,
         T_base_target=T_base_target,
+        supervisor=SupervisorState(ForceBudget(setup.target_id)),
+        t_prev_s=measurement.t_s - params.period_s,
+    )
+
+
+def start_at_contact(
+    setup: Setup, params: ControllerParams, measurement: Measurement
+) -> ControllerState:
+    """Begin at phase 4 from a coil already resting on the head (placed by hand in freedrive,
+    or a scenario's start in contact): retreat 5 mm, zero the F/T sensor, return, then force
+    control. Phases 1-3 are skipped; everything after them is the same code as after an
+    approach.
+
+    Raises:
+        InvalidInput: the headband marker is not usable in the measurement's frame.
+    """
+    T_cam_marker = _cam_marker(setup, measurement.frame, params.safety)
+    if T_cam_marker is None:
+        raise InvalidInput("cannot start: the headband marker is not tracked; make it visible")
+    return ControllerState(
+        phase=Phase.ZEROING,
+        plan=_plan_zeroing(measurement.T_base_tool, params.approach),
+        plan_t0_s=measurement.t_s,
+        T_base_target=target_in_base(setup.T_base_cam, T_cam_marker, setup.T_marker_target),
         supervisor=SupervisorState(ForceBudget(setup.target_id)),
         t_prev_s=measurement.t_s - params.period_s,
     )

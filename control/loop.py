@@ -59,6 +59,8 @@ def run(
     duration_s: float,
     on_step: Callable[[float, Step], None] | None = None,
     stop_when: Callable[[Step], bool] | None = None,
+    state: ControllerState | None = None,
+    begin: Callable[[Setup, ControllerParams, Measurement], ControllerState] = start,
 ) -> RunResult:
     """Plan from the robot's pose and run the controller until ``duration_s`` of robot time,
     a DONE/FAULT phase, ``stop_when(step)``, or a refused command.
@@ -69,6 +71,10 @@ def run(
         duration_s: the longest run [s] of robot time.
         on_step: called after every cycle with its time and result (telemetry, recording).
         stop_when: optional early end (e.g. an experiment's duration in contact).
+        state: continue from this controller state (a run resumed after a pause, or an
+            experiment branched from a common approach) instead of calling ``begin``.
+        begin: how a fresh run starts: :func:`control.controller.start` (plan the approach,
+            the default) or :func:`control.controller.start_at_contact` (coil on the head).
 
     Raises:
         Whatever :func:`control.controller.start` raises (no tracked headband, no safe plan);
@@ -77,7 +83,8 @@ def run(
     cycles = 0
     try:
         t0 = robot.init_period()
-        state = start(setup, params, _read(robot, tracker, t0))
+        if state is None:
+            state = begin(setup, params, _read(robot, tracker, t0))
         robot.wait_period(t0)
         while True:
             t = robot.init_period()

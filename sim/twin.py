@@ -214,6 +214,11 @@ class Twin:
             self._T_cam_stylus = None
         raise InvalidInput(f"no tracker frame with the stylus within {max_periods} periods")
 
+    def stage_offset(self) -> Vec3:
+        """The head stage's commanded offset (3,) [m] from its rest position, base axes."""
+        offset: Vec3 = self.data.ctrl[self.handles.stage_ctrl] - self._stage_rest
+        return offset
+
     def run_periods(self, count: int) -> None:
         """Let ``count`` control periods pass with no new command (the robot keeps its mode)."""
         for _ in range(count):

@@ -83,6 +83,11 @@ class TrackerFrame:
     t_received_ns: int
     tools: Mapping[str, ToolPose]
 
+    def __deepcopy__(self, memo: dict[int, object]) -> TrackerFrame:
+        """A frame is an immutable measurement: a copy of a tracker (a twin forked for an
+        experiment) shares its frames instead of copying their read-only mapping."""
+        return self
+
     def tool(self, name: str) -> ToolPose:
         """The pose of tool ``name``.
 
