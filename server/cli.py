@@ -1,8 +1,12 @@
 """The ``coilpilot`` command line.
 
 Subcommands:
-    demo    run the control core end to end on the synthetic bench (``server.demo``) and
-            print the figures (``--json`` for machine-readable output).
+    demo        run the control core end to end on the synthetic bench (``server.demo``) and
+                print the figures (``--json`` for machine-readable output).
+    experiment  ``paper``: the paper's E1-E5 on the twin (sim.paper) into a directory
+                (results.json, report.md, plots); ``run SCENARIO.toml``: one run from a
+                scenario file (docs/scenarios.md) into a directory (metrics.json, plots).
+    bench       ``twin``: the twin's speed with the controller in the loop, as JSON.
 """
 
 from __future__ import annotations
@@ -10,10 +14,16 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
+from bench import twin
+from bench.report import emit
 from control.errors import CoilPilotError
 from server.demo import DemoConfig, format_report, run_demo
+from sim import experiments, paper, plots, scenario
 
 
 def _positive_int(text: str) -> int:
@@ -39,7 +49,95 @@ def _parser() -> argparse.ArgumentParser:
     )
     demo.add_argument("--seed", type=_positive_int, default=7, help="random seed (default 7)")
     demo.add_argument("--json", action="store_true", help="print the report as JSON")
+
+    experiment = commands.add_parser(
+        "experiment", help="run experiments on the digital twin", description=None
+    )
+    which = experiment.add_subparsers(dest="experiment", required=True, metavar="KIND")
+    paper = which.add_parser(
+        "paper",
+        help="the paper's experiments E1-E5",
+        description="Calibrate and register through the twin, approach F3, then run E1-E5 "
+        "of SPEC §7; write results.json, report.md and the plots into --out.",
+    )
+    paper.add_argument("--out", type=Path, required=True, help="output directory")
+    paper.add_argument("--quick", action="store_true", help="shorter runs (12 s, E5 22 s)")
+    paper.add_argument("--seed", type=_positive_int, default=0, help="random seed (default 0)")
+    one = which.add_parser(
+        "run",
+        help="one run from a scenario file",
+        description="Run one scenario (format: docs/scenarios.md); write metrics.json and "
+        "plots into --out.",
+    )
+    one.add_argument("scenario", type=Path, help="scenario TOML file")
+    one.add_argument("--out", type=Path, required=True, help="output directory")
+
+    bench = commands.add_parser("bench", help="benchmarks (JSON figures)")
+    target = bench.add_subparsers(dest="bench", required=True, metavar="WHAT")
+    twin = target.add_parser(
+        "twin",
+        help="twin speed with the controller in the loop",
+        description="Real-time factor of the standard twin scene in force control (1 ms "
+        "physics, 2 ms control, the Python controller in the loop), and the wall time of "
+        "`experiment paper` at full durations.",
+    )
+    twin.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    twin.add_argument(
+        "--no-paper", action="store_true", help="skip timing `experiment paper` (~2 min)"
+    )
     return parser
+
+
+def _fail(command: str, exc: Exception) -> int:
+    print(f"coilpilot {command}: {exc}", file=sys.stderr)
+    return 1
+
+
+def _experiment(args: argparse.Namespace) -> int:
+    if args.experiment == "paper":
+        paper_config = paper.PaperConfig.of(quick=args.quick, seed=args.seed)
+        try:
+            result = paper.run_paper(paper_config, progress=lambda m: print(f"  {m}", flush=True))
+            written = paper.write_outputs(result, args.out)
+        except (CoilPilotError, OSError) as exc:
+            return _fail("experiment paper", exc)
+        for row in result.results["statements"]:
+            verdict = {True: "holds", False: "does not hold", None: "not assessed"}[row["holds"]]
+            print(f"{row['experiment']}: {row['statement']}: {row['measured']} -> {verdict}")
+        print(
+            f"wall time {result.results['meta']['wall_s']} s; wrote "
+            + ", ".join(p.name for p in written)
+            + f" in {args.out}"
+        )
+        return 0
+    try:
+        config = scenario.load_scenario(args.scenario)
+        record = experiments.run(config)
+        figures: dict[str, Any] = experiments.metrics(record, config.controller.period_s)
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "metrics.json").write_text(json.dumps(figures, indent=2) + "\n")
+        plots.run_figures(record, args.out, args.scenario.stem)
+    except (CoilPilotError, OSError) as exc:
+        return _fail("experiment run", exc)
+    print(json.dumps(figures, indent=2))
+    return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    figures: dict[str, Any] = twin.measure(contact_s=3.0)
+    report = {
+        "rtf": figures["rtf_contact"],
+        "step_us_p50": figures["twin_us_p50"],
+        "controller_us_p50": figures["controller_us_p50"],
+        **figures,
+        "paper_wall_s": None,
+    }
+    if not args.no_paper:
+        started = time.perf_counter()
+        paper.run_paper(paper.PaperConfig.of(quick=False, seed=0))
+        report["paper_wall_s"] = round(time.perf_counter() - started, 1)
+    emit(report, args.out)
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -53,6 +151,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 1
         print(json.dumps(report, indent=2) if args.json else format_report(report))
         return 0 if "stopped" not in report else 1
+    if args.command == "experiment":
+        return _experiment(args)
+    if args.command == "bench":
+        return _bench(args)
     return 2
 
 

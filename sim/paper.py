@@ -360,6 +360,11 @@ def _verdict(holds: bool | None) -> str:
     return "not assessed" if holds is None else ("holds" if holds else "does not hold")
 
 
+def _cell(text: str) -> str:
+    """A Markdown table cell: a literal ``|`` (as in |e_n|) must not split the cell."""
+    return str(text).replace("|", "\\|")
+
+
 def report_markdown(result: PaperResult) -> str:
     """``report.md``: the statements table, then the key figures of every run."""
     r, c = result.results, result.config
@@ -389,10 +394,9 @@ def report_markdown(result: PaperResult) -> str:
         "|---|---|---|---|---|---|",
     ]
     for row in r["statements"]:
-        lines.append(
-            f"| {row['experiment']} | {row['statement']} | {row['paper']} | {row['measured']} "
-            f"| **{_verdict(row['holds'])}** | {row['note']} |"
-        )
+        cells = [row["experiment"], row["statement"], row["paper"], row["measured"]]
+        cells += [f"**{_verdict(row['holds'])}**", row["note"]]
+        lines.append("| " + " | ".join(_cell(c) for c in cells) + " |")
     lines += [
         "",
         "## Runs",

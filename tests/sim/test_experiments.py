@@ -64,8 +64,8 @@ def test_quick_paper_results_have_the_issue_layout(quick_paper):
     runs = [*results["E1"].values(), *results["E2"].values(), results["E3"]]
     runs += [*results["E4"].values(), results["E5"]]
     for m in runs:
-        assert REQUIRED <= set(m), REQUIRED - set(m)
-    assert E5_EXTRA <= set(results["E5"])
+        assert set(m) >= REQUIRED, REQUIRED - set(m)
+    assert set(results["E5"]) >= E5_EXTRA
     # The preparation really went through the twin's tracker and stylus.
     prep = results["meta"]["preparation"]
     assert prep["pipeline"] == "full" and prep["calibration_poses"] == 15
