@@ -506,8 +506,13 @@ def _recorder(
 def _in_contact_pose(config: ExperimentConfig, start: InContactStart) -> Transform:
     """The true TCP pose of an :class:`InContactStart` (from the bench's geometry)."""
     head = config.twin.scene.head
-    probe = Twin(replace(config.twin, start_tool_pose=None))
-    landmarks = _truth_landmarks(probe)
+    T_marker_head = frames.invert(config.twin.T_head_marker)
+    landmarks = _landmarks(
+        {
+            name: frames.transform_point(T_marker_head, point)
+            for name, point in head.geometry.landmarks_head().items()
+        }
+    )
     model = navigation.head_model(landmarks, "ellipsoid")
     T_marker_target = navigation.target_pose(config.target.compute(model, landmarks), model)
     T_base_target = head.T_base_head @ config.twin.T_head_marker @ T_marker_target
@@ -524,6 +529,13 @@ def _in_contact_pose(config: ExperimentConfig, start: InContactStart) -> Transfo
     return frames.make_transform(R, outside + (hit - start.clearance_m) * axis)
 
 
+def _held_tracker(twin: Twin, config: ExperimentConfig) -> HeldHeadTracker | None:
+    """The headband-holding wrapper when a stage move is run without retargeting."""
+    if config.stage is None or config.stage.retarget:
+        return None
+    return HeldHeadTracker(twin.tracker)
+
+
 def _twin_for(config: ExperimentConfig) -> Twin:
     params = config.twin
     if config.start is not None:
@@ -538,7 +550,7 @@ def run(config: ExperimentConfig, prepared: Prepared | None = None) -> Record:
     prepared = prepare(config) if prepared is None else prepared
     twin = _twin_for(config)
     record = Record()
-    tracker = HeldHeadTracker(twin.tracker) if config.stage and not config.stage.retarget else None
+    tracker = _held_tracker(twin, config)
     begin = ctl.start if config.start is None else ctl.start_at_contact
     return _finish(twin, config, prepared.setup, record, tracker, begin=begin)
 
@@ -615,7 +627,7 @@ def run_from(branch: Branch, config: ExperimentConfig) -> Record:
     """Continue a copy of ``branch`` with ``config``'s controller parameters, stage move and
     duration (its twin, target and start are the branch's)."""
     twin, state, record = copy.deepcopy((branch.twin, branch.state, branch.record))
-    tracker = HeldHeadTracker(twin.tracker) if config.stage and not config.stage.retarget else None
+    tracker = _held_tracker(twin, config)
     # The branch's cycle sent its commands; the next cycle is one period later.
     twin.robot.wait_period(twin.robot.init_period())
     return _finish(twin, config, branch.setup, record, tracker, state=state)
