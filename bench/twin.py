@@ -6,7 +6,8 @@ control. Per control period (2 ms of simulated time, 1 ms physics) it times the 
 (``robot.wait_period``: physics, UR emulation, tracker emulation) and the whole cycle (read,
 controller step with its safety checks, send, twin), and reports:
 
-* ``rtf_contact``: simulated seconds per wall second in force control (median cycle);
+* ``rtf_contact``: simulated seconds per wall second over every force-control cycle (a mean:
+  the cycles in which the tracker emulation measures a 60 Hz frame count too);
 * ``twin_us_p50``: the twin's part of a period in contact;
 * ``controller_us_p50``: the rest of the cycle (read, step, safety, send) in contact;
 * ``rtf_run``: the whole run's simulated time over its wall time.
@@ -91,7 +92,8 @@ def measure(contact_s: float) -> dict[str, Any]:
         "scene": "standard twin, F3 target, contact at the head's front-left",
         "end": result.state.phase.value if result.state.cause is None else result.state.cause,
         "contact_cycles": len(in_contact),
-        "rtf_contact": round(period_us / float(np.median(cycles)), 2) if len(cycles) else None,
+        "rtf_contact": round(period_us / float(np.mean(cycles)), 2) if len(cycles) else None,
+        "cycle_us_p50": round(float(np.median(cycles)), 1) if len(cycles) else None,
         "twin_us_p50": round(float(np.median(twin_part)), 1) if len(cycles) else None,
         "controller_us_p50": round(float(np.median(cycles - twin_part)), 1)
         if len(cycles)

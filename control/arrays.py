@@ -48,14 +48,25 @@ def as_array(value: ArrayLike, shape: tuple[int | None, ...], name: str) -> Floa
         array = np.array(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise InvalidInput(f"{name} must be an array of real numbers: {exc}") from None
-    wanted = "(" + ", ".join("N" if n is None else str(n) for n in shape) + ")"
-    if array.ndim != len(shape) or any(
-        n is not None and n != actual for n, actual in zip(shape, array.shape, strict=True)
+    if array.shape != shape and (
+        array.ndim != len(shape)
+        or any(n is not None and n != actual for n, actual in zip(shape, array.shape, strict=True))
     ):
+        wanted = "(" + ", ".join("N" if n is None else str(n) for n in shape) + ")"
         raise InvalidInput(f"{name} must have shape {wanted}, got {array.shape}")
-    if not np.all(np.isfinite(array)):
+    if not all_finite(array):
         raise InvalidInput(f"{name} must be finite, got NaN or inf in {array.tolist()}")
     return array
+
+
+def all_finite(array: FloatArray) -> bool:
+    """Every element is finite (no NaN, no inf).
+
+    A NaN or inf makes the sum non-finite; a finite array's sum can only overflow for huge
+    values, which the element-wise test then clears. One reduction instead of two on the
+    500 Hz paths.
+    """
+    return math.isfinite(float(array.sum())) or bool(np.all(np.isfinite(array)))
 
 
 def as_vec3(value: ArrayLike, name: str) -> Vec3:

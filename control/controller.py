@@ -220,7 +220,8 @@ def measure(
     speed = as_array(tcp_speed, (6,), "tcp_speed")
     if not math.isfinite(t_s):
         raise InvalidInput(f"t_s must be finite, got {t_s}")
-    return Measurement(float(t_s), T, wrench, float(np.linalg.norm(speed[:3])), frame)
+    linear = speed[:3]
+    return Measurement(float(t_s), T, wrench, math.sqrt(float(linear @ linear)), frame)
 
 
 @dataclass(frozen=True)
@@ -382,6 +383,8 @@ def step(
     """One control cycle (module docstring). Pure: the same inputs give the same result."""
     result = _step(setup, params, state, measurement)
     blocked = any(isinstance(c, _BLOCKING) for c in result.commands)
+    if blocked == result.state.blocked:
+        return result
     return replace(result, state=replace(result.state, blocked=blocked))
 
 
@@ -410,6 +413,7 @@ def _step(
         cycle = ForceCycleInput(T, T_base_target[:3, 3], measurement.wrench_base)
         contact_step = force_torque_step(cycle, state.schedule, params.force)
 
+    force = measurement.wrench_base[:3]
     facts = CycleFacts(
         t_s=measurement.t_s,
         cycle_s=measurement.t_s - state.t_prev_s,
@@ -418,7 +422,7 @@ def _step(
         motion=_motion(state, tau),
         tcp=T[:3, 3],
         tcp_speed_mps=measurement.tcp_speed_mps,
-        contact_force_n=float(np.linalg.norm(measurement.wrench_base[:3])),
+        contact_force_n=math.sqrt(float(force @ force)),
         commanded_force_n=0.0 if contact_step is None else contact_step.force.magnitude,
         error_m=math.nan if contact_step is None else contact_step.metrics.e,
         sphere_centre=sphere_centre,
@@ -428,8 +432,14 @@ def _step(
     supervisor, verdict = supervise(
         state.supervisor, facts, measurement.frame, setup.head_tool, params.safety
     )
+    # The schedule's new state is taken now (one copy of the state per cycle); it only matters
+    # in CONTACT, and a phase left for a fault or a retract never reads it again.
     state = replace(
-        state, supervisor=supervisor, t_prev_s=measurement.t_s, T_base_target=T_base_target
+        state,
+        supervisor=supervisor,
+        t_prev_s=measurement.t_s,
+        T_base_target=T_base_target,
+        schedule=state.schedule if contact_step is None else contact_step.state,
     )
     reaction = verdict.reaction
 
@@ -458,7 +468,7 @@ def _step(
         return _zeroing(state, verdict, measurement, tau, params)
     if state.phase is Phase.CONTACT and contact_step is not None:
         return Step(
-            replace(state, schedule=contact_step.state),
+            state,
             (ForceMode(contact_step.command),),
             verdict,
             contact_step.metrics,

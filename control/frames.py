@@ -179,10 +179,11 @@ def rotvec_to_matrix(rotvec: Vec3) -> Matrix3:
     """Rotation matrix from a rotation vector (axis × angle [rad]); Rodrigues' formula.
 
     ``R = I + a [r]× + b [r]×²`` with ``a = sin θ / θ`` and ``b = (1 − cos θ) / θ²``, using their
-    Taylor series for small θ so that the result is accurate at every angle.
+    Taylor series for small θ so that the result is accurate at every angle. Written out in
+    float arithmetic: it runs several times per 500 Hz cycle.
     """
-    r = np.asarray(rotvec, dtype=np.float64)
-    theta_sq = float(r @ r)
+    x, y, z = float(rotvec[0]), float(rotvec[1]), float(rotvec[2])
+    theta_sq = x * x + y * y + z * z
     theta = math.sqrt(theta_sq)
     if theta < _SMALL_ANGLE:
         a = 1.0 - theta_sq / 6.0
@@ -190,9 +191,14 @@ def rotvec_to_matrix(rotvec: Vec3) -> Matrix3:
     else:
         a = math.sin(theta) / theta
         b = (1.0 - math.cos(theta)) / theta_sq
-    k = skew(r)
-    result: Matrix3 = np.eye(3) + a * k + b * (k @ k)
-    return result
+    # [r]×² = r rᵀ − θ² I, so the diagonal is 1 − b (θ² − r_i²).
+    return np.array(
+        [
+            [1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
+            [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
+            [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)],
+        ]
+    )
 
 
 def matrix_to_rotvec(rotation: Matrix3) -> Vec3:
@@ -201,7 +207,8 @@ def matrix_to_rotvec(rotation: Matrix3) -> Vec3:
     Computed through the unit quaternion, which stays well conditioned near 0 and near π (where
     ``arccos((tr R − 1) / 2)`` loses precision). At exactly π both ``±r`` are valid.
     """
-    return quat_to_rotvec(quat_from_matrix(rotation))
+    w, x, y, z = _quat_of(rotation)
+    return _rotvec_of_quat(w, x, y, z)
 
 
 def rotation_angle(rotation: Matrix3) -> float:
@@ -295,32 +302,31 @@ def matrix_to_ur_pose(transform: Transform) -> FloatArray:
 def quat_from_matrix(rotation: Matrix3) -> FloatArray:
     """Unit quaternion ``[w, x, y, z]`` with ``w >= 0`` of a rotation matrix (Shepperd's method:
     divides by the largest of the four candidate magnitudes, so it is accurate everywhere)."""
-    m = rotation
-    trace = float(m[0, 0] + m[1, 1] + m[2, 2])
+    return np.array(_quat_of(rotation))
+
+
+def _quat_of(m: Matrix3) -> tuple[float, float, float, float]:
+    """:func:`quat_from_matrix` as four floats (the 500 Hz paths use them directly)."""
+    m00, m01, m02 = float(m[0, 0]), float(m[0, 1]), float(m[0, 2])
+    m10, m11, m12 = float(m[1, 0]), float(m[1, 1]), float(m[1, 2])
+    m20, m21, m22 = float(m[2, 0]), float(m[2, 1]), float(m[2, 2])
+    trace = m00 + m11 + m22
     if trace > 0.0:
         s = 2.0 * math.sqrt(trace + 1.0)
-        q = np.array(
-            [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-        )
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * math.sqrt(max(1.0 + m[0, 0] - m[1, 1] - m[2, 2], 0.0))
-        q = np.array(
-            [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-        )
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * math.sqrt(max(1.0 + m[1, 1] - m[0, 0] - m[2, 2], 0.0))
-        q = np.array(
-            [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
-        )
+        w, x, y, z = 0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s
+    elif m00 > m11 and m00 > m22:
+        s = 2.0 * math.sqrt(max(1.0 + m00 - m11 - m22, 0.0))
+        w, x, y, z = (m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s
+    elif m11 > m22:
+        s = 2.0 * math.sqrt(max(1.0 + m11 - m00 - m22, 0.0))
+        w, x, y, z = (m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s
     else:
-        s = 2.0 * math.sqrt(max(1.0 + m[2, 2] - m[0, 0] - m[1, 1], 0.0))
-        q = np.array(
-            [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-        )
-    if q[0] < 0.0:
-        q = -q
-    result: FloatArray = q / np.linalg.norm(q)
-    return result
+        s = 2.0 * math.sqrt(max(1.0 + m22 - m00 - m11, 0.0))
+        w, x, y, z = (m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    if w < 0.0:
+        norm = -norm
+    return w / norm, x / norm, y / norm, z / norm
 
 
 def quat_to_matrix(quat: FloatArray) -> Matrix3:
@@ -373,16 +379,17 @@ def quat_conjugate(quat: FloatArray) -> FloatArray:
 
 def quat_to_rotvec(quat: FloatArray) -> Vec3:
     """Rotation vector (angle in [0, π]) of a unit quaternion ``[w, x, y, z]``."""
-    q = quat if quat[0] >= 0.0 else -quat
-    vector_norm = float(np.linalg.norm(q[1:]))
-    angle = 2.0 * math.atan2(vector_norm, float(q[0]))
-    if angle < _SMALL_ANGLE:
-        # angle / sin(angle/2) -> 2 / w as the angle -> 0 (w -> 1).
-        factor = 2.0 / float(q[0])
-    else:
-        factor = angle / vector_norm
-    result: Vec3 = factor * q[1:]
-    return result
+    return _rotvec_of_quat(float(quat[0]), float(quat[1]), float(quat[2]), float(quat[3]))
+
+
+def _rotvec_of_quat(w: float, x: float, y: float, z: float) -> Vec3:
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    vector_norm = math.sqrt(x * x + y * y + z * z)
+    angle = 2.0 * math.atan2(vector_norm, w)
+    # angle / sin(angle/2) -> 2 / w as the angle -> 0 (w -> 1).
+    factor = 2.0 / w if angle < _SMALL_ANGLE else angle / vector_norm
+    return np.array([factor * x, factor * y, factor * z])
 
 
 def slerp(q_start: FloatArray, q_end: FloatArray, fraction: float) -> FloatArray:

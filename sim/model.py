@@ -338,9 +338,13 @@ def build_mjcf(params: TwinModelParams | None = None) -> str:
     physics = params.physics
     root = ET.Element("mujoco", model="coilpilot_twin")
     _sub(root, "compiler", angle="radian", autolimits="true")
-    _sub(root, "option", timestep=physics.timestep, integrator=physics.integrator,
-         cone=physics.cone, impratio=physics.impratio,
-         noslip_iterations=physics.noslip_iterations, gravity=physics.gravity)  # fmt: skip
+    option = _sub(root, "option", timestep=physics.timestep, integrator=physics.integrator,
+                  cone=physics.cone, impratio=physics.impratio,
+                  noslip_iterations=physics.noslip_iterations, gravity=physics.gravity)  # fmt: skip
+    # The BVH midphase prunes nothing here (one head against the coil's 92 geoms, all within
+    # the head's bounding sphere in contact) and costs ~6 µs per step; the contacts found
+    # are the same without it (tests/sim/test_model.py).
+    _sub(option, "flag", midphase="disable")
     _defaults(root, params)
     world = _sub(root, "worldbody")
     _sub(world, "light", name="top", pos="0 0 2.5", dir="0 0 -1", directional="true")

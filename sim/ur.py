@@ -76,7 +76,7 @@ import mujoco
 import numpy as np
 
 from control import frames
-from control.arrays import FloatArray, Matrix3, Vec3, as_array, as_float
+from control.arrays import FloatArray, Matrix3, Vec3, all_finite, as_array, as_float
 from control.errors import InvalidInput
 from control.robot.protocol import RobotStatus, RuntimeState, SafetyMode
 from sim.ftsensor import WristFTSensor
@@ -120,6 +120,7 @@ class _ForceMode:
     held: tuple[int, ...]
     wrench: FloatArray
     limits: FloatArray
+    negative_limits: FloatArray
     velocity: FloatArray
     p_hold: Vec3
     R_hold: Matrix3
@@ -445,12 +446,11 @@ class TwinRobot:
         limits: FloatArray,
     ) -> bool:
         """Enter or update force mode (module docstring); only type 2 is emulated."""
-        pose = _vector6(task_frame, "task_frame")
-        chosen = _vector6(selection, "selection")
+        pose, chosen, command, bounds = _vectors6(
+            (task_frame, selection, wrench, limits), ("task_frame", "selection", "wrench", "limits")
+        )
         if not ((chosen == 0.0) | (chosen == 1.0)).all():
             raise InvalidInput(f"selection must hold only 0 and 1, got {chosen.tolist()}")
-        command = _vector6(wrench, "wrench")
-        bounds = _vector6(limits, "limits")
         if (bounds < 0.0).any():
             raise InvalidInput(f"limits must be ≥ 0, got {bounds.tolist()}")
         if isinstance(force_type, bool) or not isinstance(force_type, int | np.integer):
@@ -462,7 +462,7 @@ class TwinRobot:
                 f"force_mode: type {force_type} is not emulated by the twin (only type 2, "
                 "frame not transformed)"
             )
-        R_task = _rotvec_matrix(float(pose[3]), float(pose[4]), float(pose[5]))
+        R_task = frames.rotvec_to_matrix(pose[3:])
         held = tuple(i for i in range(6) if chosen[i] == 0.0)
         state = self._force
         if state is None or state.held != held:
@@ -474,12 +474,14 @@ class TwinRobot:
                 held=held,
                 wrench=command,
                 limits=bounds,
+                negative_limits=-bounds,
                 velocity=velocity,
                 p_hold=self._d.site_xpos[tcp].copy(),
                 R_hold=self._d.site_xmat[tcp].reshape(3, 3).copy(),
             )
             self._force, self._mode = state, _Mode.FORCE
-        state.R_task, state.wrench, state.limits = R_task, command, bounds
+        state.R_task, state.wrench = R_task, command
+        state.limits, state.negative_limits = bounds, -bounds
         return True
 
     def kick_watchdog(self) -> bool:
@@ -557,6 +559,7 @@ class TwinRobot:
         if not 0.0 <= value <= 2.0:
             return self._refuse(f"force_mode_set_gain_scaling: {value:g} is outside [0, 2]")
         self._gain = value
+        self._drive = value * self._input
         return True
 
     def zero_ft_sensor(self) -> bool:
@@ -623,6 +626,7 @@ class TwinRobot:
             self._input = -np.expm1(-rate) * self._tau_damping / (self._mass * value)
         else:
             self._input = self._dt / self._mass
+        self._drive = self._gain * self._input  # per-axis velocity change per unit error
 
     def _refuse(self, reason: str) -> bool:
         self._last_error = reason
@@ -805,18 +809,18 @@ class TwinRobot:
     def _force_twist(self, state: _ForceMode) -> None:
         """The force-mode admittance of this period (module docstring)."""
         R, w, v = state.R_task, self._sensor.wrench_base, state.velocity
-        error = state.wrench.copy()
-        error[:3] -= R.T @ w[:3]
-        error[3:] -= R.T @ w[3:]
+        # Rows [f; τ] @ R are (Rᵀf)ᵀ and (Rᵀτ)ᵀ: the measured wrench in task-frame axes.
+        error = state.wrench - (w.reshape(2, 3) @ R).ravel()
         v *= self._decay
-        v += self._gain * error * self._input
-        np.clip(v, -state.limits, state.limits, out=v)
+        v += self._drive * error
+        np.minimum(v, state.limits, out=v)
+        np.maximum(v, state.negative_limits, out=v)
         if state.held:
             tcp = self._h.tcp_site
             R_tcp = self._d.site_xmat[tcp].reshape(3, 3)
             deviation = np.empty(6)
             deviation[:3] = R.T @ (self._d.site_xpos[tcp] - state.p_hold)
-            deviation[3:] = R.T @ _rotvec_of(R_tcp @ state.R_hold.T)
+            deviation[3:] = R.T @ frames.matrix_to_rotvec(R_tcp @ state.R_hold.T)
             hold_rate = 1.0 / self._params.hold_time_constant_s
             for axis in state.held:
                 if abs(deviation[axis]) > state.limits[axis]:
@@ -827,9 +831,7 @@ class TwinRobot:
                     )
                     return
                 v[axis] = -hold_rate * deviation[axis]
-        twist = self._twist
-        twist[:3] = R @ v[:3]
-        twist[3:] = R @ v[3:]
+        self._twist[:] = (v.reshape(2, 3) @ R.T).ravel()  # R v, linear and angular
 
     def _solve_ik(self) -> None:
         """Joint speeds of the twist by damped least squares, scaled to the speed limit."""
@@ -855,45 +857,14 @@ def _acceleration(value: float, name: str) -> float:
     return as_float(value, name, low=0.0, high=MAX_TOOL_ACCELERATION, low_open=True)
 
 
-def _vector6(value: FloatArray, name: str) -> FloatArray:
-    """``as_array(value, (6,), name)`` with a fast path for the 500 Hz commands (same errors)."""
+def _vectors6(values: tuple[FloatArray, ...], names: tuple[str, ...]) -> FloatArray:
+    """``as_array(value, (6,), name)`` of each value, stacked (k, 6): one conversion and one
+    finiteness test for the 500 Hz commands, the per-argument checks (and their messages) when
+    that fails."""
     try:
-        array = np.array(value, dtype=np.float64)
+        stacked = np.array(values, dtype=np.float64)
     except (TypeError, ValueError):
-        return as_array(value, (6,), name)
-    if array.shape != (6,) or not math.isfinite(float(array.sum())):
-        return as_array(value, (6,), name)
-    return array
-
-
-def _rotvec_matrix(x: float, y: float, z: float) -> Matrix3:
-    """Rotation matrix of the rotation vector ``(x, y, z)`` [rad]: Rodrigues' formula in float
-    arithmetic for the 500 Hz path, the formula (and small-angle series) of
-    ``control.frames.rotvec_to_matrix``."""
-    theta_sq = x * x + y * y + z * z
-    if theta_sq < 1e-8:
-        a, b = 1.0 - theta_sq / 6.0, 0.5 - theta_sq / 24.0
-    else:
-        theta = math.sqrt(theta_sq)
-        a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / theta_sq
-    return np.array(
-        [
-            [1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
-            [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
-            [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)],
-        ]
-    )
-
-
-def _rotvec_of(R: Matrix3) -> Vec3:
-    """Rotation vector (3,) [rad] of ``R`` from its antisymmetric part and trace, in float
-    arithmetic for the 500 Hz path: exact up to rounding below ~170° (the axis of a rotation
-    near 180° is ill-conditioned in this form; ``control.frames.matrix_to_rotvec`` is the
-    robust one). Used for force-mode pose deviations, which stay far below that."""
-    x = 0.5 * float(R[2, 1] - R[1, 2])
-    y = 0.5 * float(R[0, 2] - R[2, 0])
-    z = 0.5 * float(R[1, 0] - R[0, 1])
-    sine = math.sqrt(x * x + y * y + z * z)
-    cosine = 0.5 * (float(R[0, 0] + R[1, 1] + R[2, 2]) - 1.0)
-    factor = math.atan2(sine, cosine) / sine if sine > 1e-12 else 1.0
-    return np.array([factor * x, factor * y, factor * z])
+        stacked = None
+    if stacked is None or stacked.shape != (len(values), 6) or not all_finite(stacked):
+        stacked = np.stack([as_array(v, (6,), n) for v, n in zip(values, names, strict=True)])
+    return stacked

@@ -24,7 +24,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from control.arrays import Transform, Vec3
+from control.arrays import Transform, Vec3, all_finite
 from control.errors import InvalidInput
 from control.frames import invert, transform_point, validate_transform
 
@@ -60,7 +60,7 @@ class ToolPose:
     @property
     def visible(self) -> bool:
         """Pose present and finite (it may still be out of volume or fit badly)."""
-        return self.status is not ToolStatus.MISSING and bool(np.all(np.isfinite(self.T_cam_tool)))
+        return self.status is not ToolStatus.MISSING and all_finite(self.T_cam_tool)
 
 
 MISSING_TOOL = ToolPose(NAN_POSE, math.nan, ToolStatus.MISSING)

@@ -369,11 +369,10 @@ def test_ft_reads_the_coil_weight_held_by_the_wrist_at_rest(twin):
     np.testing.assert_allclose(d.sensordata[h.ft_torque], 0.0, atol=1e-9)
 
 
-def test_ft_reads_a_push_into_the_head_as_plus_tool_z():
+def _pressed_scene(push_n: float):
     """The coil floor, flange down, held 2 mm above the head's vertex by the arm servos; the
-    stage z servo is switched off and a 20 N upward force presses the head into the floor.
-    After zeroing out of contact the F/T reads +20 N along tool +z (tool-on-head), balanced by
-    the summed contact forces, with the contact centred (|τ_tcp|/F small)."""
+    stage z servo is switched off and ``push_n`` upward presses the head into the floor for
+    1 s. Returns the model, handles, data and the F/T reading zeroed out of contact."""
     params = model_params.TwinModelParams()
     m = model.load_model(params)
     h = model.TwinHandles.of(m)
@@ -396,10 +395,18 @@ def test_ft_reads_a_push_into_the_head_as_plus_tool_z():
     stage_z = h.stage_actuators[2]
     m.actuator_gainprm[stage_z, 0] = 0.0
     m.actuator_biasprm[stage_z, :3] = 0.0
-    push_n = 20.0
     d.xfrc_applied[h.head_body, 2] = push_n
     for _ in range(1000):
         mujoco.mj_step(m, d)
+    return m, h, d, zero
+
+
+def test_ft_reads_a_push_into_the_head_as_plus_tool_z():
+    """Pressed 20 N into the floor (_pressed_scene), after zeroing out of contact the F/T
+    reads +20 N along tool +z (tool-on-head), balanced by the summed contact forces, with the
+    contact centred (|τ_tcp|/F small)."""
+    push_n = 20.0
+    m, h, d, zero = _pressed_scene(push_n)
 
     assert warnings_raised(d) == [0] * len(d.warning)
     assert d.ncon >= 1
@@ -428,3 +435,26 @@ def test_inverse_kinematics_recovers_a_reachable_pose_and_refuses_an_unreachable
     far = frames.make_transform(np.eye(3), np.array([2.0, 0.0, 0.5]))
     with pytest.raises(InvalidInput, match="no inverse kinematics solution"):
         model.inverse_kinematics(far, q_true)
+
+
+def test_contacts_are_the_same_with_the_midphase_disabled():
+    """The model disables MuJoCo's BVH midphase for speed; in contact it must find exactly the
+    contacts the midphase finds (same geoms, depths and positions)."""
+    m, _, d, _ = _pressed_scene(20.0)
+    assert m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_MIDPHASE
+
+    def contacts(flags: int) -> list[tuple[int, int, float, tuple[float, ...]]]:
+        m.opt.disableflags = flags
+        probe = mujoco.MjData(m)
+        mujoco.mj_copyData(probe, m, d)
+        mujoco.mj_forward(m, probe)
+        found = [
+            (int(c.geom1), int(c.geom2), float(c.dist), tuple(c.pos.tolist()))
+            for c in probe.contact[: probe.ncon]
+        ]
+        return sorted(found)
+
+    without = contacts(int(m.opt.disableflags))
+    with_midphase = contacts(int(m.opt.disableflags) & ~int(mujoco.mjtDisableBit.mjDSBL_MIDPHASE))
+    assert len(without) >= 1
+    assert without == with_midphase

@@ -14,9 +14,6 @@ import re
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
-from hypothesis.extra.numpy import arrays
 from support import twin
 
 from control import frames
@@ -599,23 +596,3 @@ def test_an_arm_outside_its_joint_limits_is_refused():
     d.qpos[0] = 7.0
     with pytest.raises(InvalidInput, match="outside its joint limits"):
         ur.TwinRobot(m, d)
-
-
-# ----------------------------------------------------------------------------- fast rotations
-
-rotvecs = arrays(np.float64, 3, elements=st.floats(-1.7, 1.7))
-"""Rotation vectors of angles up to 168° (inside the fast log's documented ~170° range)."""
-
-
-@settings(max_examples=60, deadline=None)
-@given(rotvecs)
-def test_fast_rotation_helpers_match_control_frames(rotvec):
-    R = ur._rotvec_matrix(*rotvec)
-    np.testing.assert_allclose(R, frames.rotvec_to_matrix(rotvec), atol=1e-14)
-    np.testing.assert_allclose(ur._rotvec_of(R), rotvec, atol=1e-9)
-
-
-def test_fast_rotation_helpers_at_tiny_angles():
-    tiny = np.array([1e-9, -2e-9, 3e-9])
-    np.testing.assert_allclose(ur._rotvec_of(ur._rotvec_matrix(*tiny)), tiny, atol=1e-18)
-    np.testing.assert_array_equal(ur._rotvec_of(np.eye(3)), np.zeros(3))
