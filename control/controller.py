@@ -241,6 +241,9 @@ class ControllerState:
         t_prev_s: the previous cycle's time.
         blocked: the last cycle's commands included a blocking one (its cycle may be long).
         cause: why the controller is in FAULT (None otherwise).
+        operator_hold: the operator paused (:func:`hold`): the approach or zeroing stands still
+            with its plan time frozen; in contact the target stays where it was in the base
+            (head-motion compensation off) while adhesion and the torque law go on.
     """
 
     phase: Phase
@@ -256,6 +259,7 @@ class ControllerState:
     retract_axis: Vec3 | None = None
     blocked: bool = False
     cause: str | None = None
+    operator_hold: bool = False
 
 
 @dataclass(frozen=True)
@@ -381,7 +385,12 @@ def step(
     setup: Setup, params: ControllerParams, state: ControllerState, measurement: Measurement
 ) -> Step:
     """One control cycle (module docstring). Pure: the same inputs give the same result."""
-    result = _step(setup, params, state, measurement)
+    return _mark_blocking(_step(setup, params, state, measurement))
+
+
+def _mark_blocking(result: Step) -> Step:
+    """Record in the state whether the step's commands include a blocking one (the next
+    cycle may then start late without being an overrun)."""
     blocked = any(isinstance(c, _BLOCKING) for c in result.commands)
     if blocked == result.state.blocked:
         return result
@@ -396,6 +405,8 @@ def _step(
     T = measurement.T_base_tool
     tau = measurement.t_s - state.plan_t0_s
     T_cam_marker = _cam_marker(setup, measurement.frame, params.safety)
+    if state.operator_hold and state.phase is Phase.CONTACT:
+        T_cam_marker = None  # paused: the coil stays on the last target, not the head
     if T_cam_marker is not None:
         T_base_marker = setup.T_base_cam @ T_cam_marker
         T_base_target = target_in_base(setup.T_base_cam, T_cam_marker, setup.T_marker_target)
@@ -458,7 +469,10 @@ def _step(
             state, verdict, (StopL(params.stop_deceleration),), f"stopped: {verdict.cause}"
         )
 
-    if reaction >= Reaction.HOLD and state.phase in (Phase.APPROACH, Phase.ZEROING):
+    if (reaction >= Reaction.HOLD or state.operator_hold) and state.phase in (
+        Phase.APPROACH,
+        Phase.ZEROING,
+    ):
         # Stand still and freeze plan time: the plan resumes where it stopped.
         held = replace(state, plan_t0_s=state.plan_t0_s + params.period_s)
         return Step(held, (SpeedL(_STILL, params.speed_acceleration),), verdict)
@@ -474,6 +488,60 @@ def _step(
             contact_step.metrics,
         )
     return _retract(state, verdict, T, params)
+
+
+# --------------------------------------------------------------------------- operator commands
+
+
+def rebase(state: ControllerState, t_s: float, period_s: float) -> ControllerState:
+    """The same state with plan time 0 and the previous cycle moved to ``t_s`` (a plan made
+    at preview time and started when the operator confirms it). Pure."""
+    return replace(state, plan_t0_s=t_s, t_prev_s=t_s - period_s)
+
+
+def hold(state: ControllerState) -> ControllerState:
+    """Pause (the operator's HOLD): see ``ControllerState.operator_hold``. Pure."""
+    return replace(state, operator_hold=True)
+
+
+def resume(state: ControllerState) -> ControllerState:
+    """End an operator pause: the plan goes on from where it stood, the target follows the
+    head again. Pure."""
+    return replace(state, operator_hold=False)
+
+
+def retract(
+    state: ControllerState, measurement: Measurement, params: ControllerParams, why: str
+) -> Step:
+    """The operator's RETRACT: leave force mode (in contact) and back the coil off along its
+    axis by ``retract_distance_m``; later cycles of :func:`step` finish the retract and end in
+    FAULT with ``why`` as the cause (the caller's session decides whether that is a normal
+    end). A controller already retracting, done or faulted is returned unchanged with no
+    command.
+    """
+    if state.phase in (Phase.RETRACT, Phase.DONE, Phase.FAULT):
+        return Step(state, (), Verdict(Reaction.NONE, ()))
+    return _mark_blocking(
+        _begin_retract(
+            replace(state, operator_hold=False),
+            Verdict(Reaction.NONE, ()),
+            measurement.T_base_tool,
+            params,
+            why,
+        )
+    )
+
+
+def stop(state: ControllerState, params: ControllerParams, why: str) -> Step:
+    """Stop where the coil is (the operator's STOP, a lost server, a robot fault): leave force
+    mode if in it, decelerate with ``stopL``, FAULT with ``why``. Valid in every phase
+    (in DONE or FAULT nothing is sent and the first cause is kept)."""
+    if state.phase in (Phase.DONE, Phase.FAULT):
+        return Step(state, (), Verdict(Reaction.NONE, ()))  # already stopped: keep its cause
+    commands: tuple[Command, ...] = (StopL(params.stop_deceleration),)
+    if state.phase is Phase.CONTACT:
+        commands = (ForceModeStop(), *commands)
+    return _mark_blocking(_fault(state, Verdict(Reaction.NONE, ()), commands, why))
 
 
 def _fault(

@@ -84,13 +84,13 @@ def run(
     try:
         t0 = robot.init_period()
         if state is None:
-            state = begin(setup, params, _read(robot, tracker, t0))
+            state = begin(setup, params, read(robot, tracker, t0))
         robot.wait_period(t0)
         while True:
             t = robot.init_period()
             if t - t0 > duration_s:
                 return RunResult(state, cycles)
-            result = step(setup, params, state, _read(robot, tracker, t))
+            result = step(setup, params, state, read(robot, tracker, t))
             state = result.state
             cycles += 1
             refused = send_all(robot, result.commands)
@@ -104,14 +104,29 @@ def run(
                 return RunResult(state, cycles)
             robot.wait_period(t)
     finally:
-        # Both are attempted whatever the first returns; a refusal here means the robot is
-        # already stopped by its own safety system or unreachable, and is logged.
-        if not robot.force_mode_stop():
-            _log.warning("forceModeStop refused while making the robot safe")
-        if not robot.speed_stop(SAFE_DECELERATION):
-            _log.warning("speedStop refused while making the robot safe")
+        make_safe(robot)
 
 
-def _read(robot: Robot, tracker: Tracker, t: float) -> Measurement:
+def read(robot: Robot, tracker: Tracker, t: float) -> Measurement:
+    """This cycle's measurement: the robot's TCP pose, wrench and speed and the latest
+    tracker frame, validated (:func:`control.controller.measure`)."""
     frame = tracker.latest_frame()
     return measure(t, robot.tcp_pose(), robot.tcp_force(), robot.tcp_speed(), frame)
+
+
+def make_safe(robot: Robot) -> None:
+    """Leave force mode and decelerate the arm to rest (the ``finally:`` of every loop).
+
+    Both are attempted whatever the first does: a refusal means the robot is already stopped
+    by its own safety system or unreachable, and is logged; an exception from the first is
+    logged and the second still runs. Never raises.
+    """
+    for name, call in (
+        ("forceModeStop", robot.force_mode_stop),
+        ("speedStop", lambda: robot.speed_stop(SAFE_DECELERATION)),
+    ):
+        try:
+            if not call():
+                _log.warning("%s refused while making the robot safe", name)
+        except Exception:
+            _log.exception("%s failed while making the robot safe", name)

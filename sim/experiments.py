@@ -503,7 +503,7 @@ def _recorder(
     return on_step
 
 
-def _in_contact_pose(config: ExperimentConfig, start: InContactStart) -> Transform:
+def in_contact_pose(config: ExperimentConfig, start: InContactStart) -> Transform:
     """The true TCP pose of an :class:`InContactStart` (from the bench's geometry)."""
     head = config.twin.scene.head
     T_marker_head = frames.invert(config.twin.T_head_marker)
@@ -539,7 +539,7 @@ def _held_tracker(twin: Twin, config: ExperimentConfig) -> HeldHeadTracker | Non
 def _twin_for(config: ExperimentConfig) -> Twin:
     params = config.twin
     if config.start is not None:
-        params = replace(params, start_tool_pose=_in_contact_pose(config, config.start))
+        params = replace(params, start_tool_pose=in_contact_pose(config, config.start))
     twin = Twin(params)
     twin.run_periods(20)  # the tracker's first frames (60 Hz, ~14 ms latency)
     return twin

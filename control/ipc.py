@@ -1,0 +1,161 @@
+"""The messages between the server and the controller worker (both directions), picklable.
+
+Commands go in through a bounded queue, each in an :class:`Envelope` with an id; the worker
+answers every one with a ``REPLY`` :class:`WorkerEvent` naming that id (accepted, or the
+reason it was refused), so the server can turn a refused command into a clear HTTP error.
+A command is one of:
+
+* a session event of :mod:`control.session` the operator may send (:data:`OPERATOR_EVENTS`:
+  Cancel, Confirm, Hold, Resume, Retract, Finish, Stop, Reset);
+* :class:`Prepare`: the stored calibration, registration and target as the controller's
+  :class:`~control.controller.Setup` (the worker applies Calibrated / Registered /
+  TargetSet for the ids that changed);
+* :class:`RequestPlan`: plan from the robot's present pose and show it as a preview;
+* :class:`Shutdown`: make the robot safe and end the process.
+
+Events come out through a queue as :class:`WorkerEvent`: the ready handshake, session state
+changes (with what is done, what is missing and which commands are allowed), plans, safety
+trips with values and thresholds, robot faults, replies, errors and the exit.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from control import session
+from control.controller import ControllerParams, Setup
+from control.errors import InvalidInput
+
+OPERATOR_EVENTS: tuple[type[session.Event], ...] = (
+    session.Cancel,
+    session.Confirm,
+    session.Hold,
+    session.Resume,
+    session.Retract,
+    session.Finish,
+    session.Stop,
+    session.Reset,
+)
+"""The session events the server may send as commands (the others are the worker's own)."""
+
+
+@dataclass(frozen=True)
+class Prepare:
+    """The setup a plan needs, as stored by the server.
+
+    Attributes:
+        setup: calibration (``T_base_cam``), target and keep-out sphere in the head-marker
+            frame.
+        params: the controller's parameters for this treatment.
+        calibration_id, registration_id, target_id: the stored records' ids.
+    """
+
+    setup: Setup
+    params: ControllerParams
+    calibration_id: int
+    registration_id: int
+    target_id: int
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.setup, Setup):
+            raise InvalidInput(f"Prepare.setup must be a Setup, got {type(self.setup).__name__}")
+        if not isinstance(self.params, ControllerParams):
+            raise InvalidInput(
+                f"Prepare.params must be ControllerParams, got {type(self.params).__name__}"
+            )
+
+
+@dataclass(frozen=True)
+class RequestPlan:
+    """Plan from the robot's present pose and show the preview (PlanReady).
+
+    Attributes:
+        plan_id: the id the preview will carry (Confirm must name it).
+        start_in_contact: the coil already rests on the head: begin at phase 4.
+    """
+
+    plan_id: int
+    start_in_contact: bool = False
+
+
+@dataclass(frozen=True)
+class Shutdown:
+    """Make the robot safe and end the worker."""
+
+    reason: str = "shutdown requested"
+
+
+Command = Prepare | RequestPlan | Shutdown | session.Event
+
+
+@dataclass(frozen=True)
+class Envelope:
+    """A command with the id its REPLY will name."""
+
+    command_id: int
+    command: Command
+
+
+class EventKind(enum.StrEnum):
+    """What a :class:`WorkerEvent` reports."""
+
+    READY = "ready"
+    """The backends are up and the loop is about to start (the handshake)."""
+    REPLY = "reply"
+    """The answer to one command: ``data`` has ``command_id``, ``ok`` and ``error``."""
+    SESSION = "session"
+    """The session changed state: ``data`` is :func:`session_summary`."""
+    PLAN = "plan"
+    """A preview: ``data`` has plan_id, duration_s, clearance_m and the path."""
+    CONTROLLER = "controller"
+    """A controller event (contact, zeroing, force control started, ...)."""
+    SAFETY = "safety"
+    """A safety violation began: kind, reaction, value, threshold, message."""
+    ROBOT = "robot"
+    """The robot's own state changed (protective stop, e-stop, program stopped, link lost)."""
+    SERVER_LOST = "server_lost"
+    """The server's heartbeat is older than its timeout: the robot was stopped."""
+    ERROR = "error"
+    """Something failed in the worker (the message says what); the robot was made safe."""
+    EXIT = "exit"
+    """The loop ended and the robot was made safe; the last event of a worker."""
+
+
+@dataclass(frozen=True)
+class WorkerEvent:
+    """One event from the worker.
+
+    Attributes:
+        kind: what it reports.
+        t_s: the robot's period clock [s] when it happened (the twin's simulated clock).
+        cycle: the worker's cycle count then.
+        message: one human-readable line.
+        data: JSON-ready details (numbers in SI units).
+    """
+
+    kind: EventKind
+    t_s: float
+    cycle: int
+    message: str
+    data: Mapping[str, Any] = field(default_factory=dict)
+
+
+def session_summary(s: session.Session) -> dict[str, Any]:
+    """A session's state, ids, missing results and allowed commands, JSON-ready."""
+    return {
+        "state": s.state.value,
+        "since_s": s.since_s,
+        "calibration_id": s.calibration_id,
+        "registration_id": s.registration_id,
+        "target_id": s.target_id,
+        "plan_id": s.plan_id,
+        "starts_in_contact": s.starts_in_contact,
+        "confirmed_by": s.confirmed_by,
+        "held_from": None if s.held_from is None else s.held_from.value,
+        "cause": s.cause,
+        "missing": sorted(p.value for p in s.missing),
+        "allowed": sorted(kind.__name__ for kind in session.allowed(s) if kind in OPERATOR_EVENTS),
+    }

@@ -1,0 +1,676 @@
+"""The controller worker: the process that owns the robot and runs the 500 Hz loop.
+
+Started by :class:`control.link.WorkerLink` with the ``spawn`` start method (its own
+interpreter and GIL). :func:`worker_main` builds the robot and tracker from a picklable
+factory, sends READY, and runs :class:`Worker` until a Shutdown, a lost server or an error;
+whatever ends it, the robot is made safe in ``finally:`` (force mode left, arm decelerated)
+and the backends are closed.
+
+One cycle (:meth:`Worker.cycle`), on the robot's period clock (``init_period``/``wait_period``:
+monotonic on the UR, simulated on the twin, which paces it to the wall clock):
+
+1. read the robot and the latest tracker frame (:func:`control.loop.read`); a reading that is
+   not finite (a lost link) stops the session;
+2. take up to ``commands_per_cycle`` commands from the queue (:mod:`control.ipc`), apply them
+   to the session (:mod:`control.session`) and the controller, and reply to each;
+3. check the server's heartbeat (older than ``server_timeout_s``: stop, SERVER_LOST) and the
+   robot's own status (protective or emergency stop, program not running: stop);
+4. the session's timeouts (:func:`control.session.tick`);
+5. while the session moves the robot, one controller step (:func:`control.controller.step`:
+   the target from this cycle's headband frame, the force/torque law, every safety check of
+   control.supervisor) and its commands sent (:func:`control.execute.send_all`, every result
+   checked); when nothing moves, only the RTDE watchdog is kicked;
+6. one telemetry row (:mod:`control.telemetry`) and the events of the cycle.
+
+Time figures of a row (``cycle_s``, ``compute_s``, ``late_s``) are on the wall clock
+(``time.perf_counter``), whatever the robot's clock is: they say whether the loop keeps 500 Hz.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from control import controller as ctl
+from control import session
+from control.commands import ForceMode
+from control.errors import CoilPilotError, InvalidInput
+from control.execute import send_all
+from control.frames import matrix_to_ur_pose, quat_from_matrix
+from control.ipc import (
+    OPERATOR_EVENTS,
+    Envelope,
+    EventKind,
+    Prepare,
+    RequestPlan,
+    Shutdown,
+    WorkerEvent,
+    session_summary,
+)
+from control.loop import make_safe, read
+from control.robot.protocol import CONTROL_PERIOD_S, Robot
+from control.safety import Reaction
+from control.telemetry import Flag, TelemetryRing
+from control.tracker.protocol import ToolStatus, Tracker, TrackerFrame
+
+_log = logging.getLogger(__name__)
+
+Backends = tuple[Robot, Tracker]
+BackendFactory = Callable[[], Backends]
+"""Builds the robot and tracker inside the worker process; must be picklable (a module-level
+function or a ``functools.partial`` of one) because the worker is spawned."""
+
+PHASE_CODES: tuple[ctl.Phase | None, ...] = (None, *ctl.Phase)
+"""Telemetry ``phase`` code -> controller phase (0: no controller running)."""
+SESSION_STATE_CODES: tuple[session.SessionState, ...] = tuple(session.SessionState)
+"""Telemetry ``session_state`` code -> session state."""
+ORPHAN_AFTER_S = 10.0
+"""[s] a server heartbeat this old means the server process is gone: the worker, having
+stopped the robot when the heartbeat first went stale, ends itself."""
+_PHASE_CODE = {phase: code for code, phase in enumerate(PHASE_CODES)}
+_STATE_CODE = {state: code for code, state in enumerate(SESSION_STATE_CODES)}
+
+
+class _Beat(Protocol):
+    """A shared double (``multiprocessing.Value('d')``): a heartbeat's last time [s]."""
+
+    value: float
+
+
+class _Queue(Protocol):
+    def get_nowait(self) -> Any: ...
+    def put_nowait(self, item: Any) -> None: ...
+
+
+@dataclass(frozen=True)
+class WorkerConfig:
+    """The worker's loop settings.
+
+    Attributes:
+        period_s: the control period [s] (the UR's 2 ms); must be the robot's.
+        server_timeout_s: [s] the server's heartbeat may be this old before the worker stops
+            the robot and reports SERVER_LOST (SAFETY.md: 1 s).
+        commands_per_cycle: commands taken from the queue per cycle at most (the rest wait a
+            cycle; the queue is bounded by the link).
+        session: the session's time limits.
+        head_tool, coil_tool: the tracker's tool names of the headband and coil markers.
+    """
+
+    period_s: float = CONTROL_PERIOD_S
+    server_timeout_s: float = 1.0
+    commands_per_cycle: int = 8
+    session: session.SessionParams = field(default_factory=session.SessionParams)
+    head_tool: str = "head"
+    coil_tool: str = "coil"
+
+    def __post_init__(self) -> None:
+        for name in ("period_s", "server_timeout_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0.0):
+                raise InvalidInput(f"WorkerConfig.{name} must be a positive number, got {value!r}")
+        count = self.commands_per_cycle
+        if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+            raise InvalidInput(f"WorkerConfig.commands_per_cycle must be >= 1, got {count!r}")
+
+
+class _Stopping(Exception):
+    """Raised inside a cycle to end the loop after the cycle's bookkeeping."""
+
+
+class Worker:
+    """The loop's state and one cycle (module docstring). Built inside the worker process."""
+
+    def __init__(
+        self,
+        robot: Robot,
+        tracker: Tracker,
+        config: WorkerConfig,
+        ring: TelemetryRing,
+        commands: _Queue,
+        events: _Queue,
+        server_beat: _Beat,
+        worker_beat: _Beat,
+    ) -> None:
+        self.robot, self.tracker, self.config, self.ring = robot, tracker, config, ring
+        self._commands, self._events = commands, events
+        self._server_beat, self._worker_beat = server_beat, worker_beat
+        self.cycles = 0
+        self.running = True
+        self._t = 0.0
+        self.session = session.new_session(0.0, config.session)
+        self._setup: ctl.Setup | None = None
+        self._params = ctl.ControllerParams()
+        self._pending: ctl.ControllerState | None = None
+        self._state: ctl.ControllerState | None = None
+        self._last_step: ctl.Step | None = None
+        self._last_frame = -1
+        self._fresh_until = -math.inf
+        self._active_violations: frozenset[str] = frozenset()
+        self._robot_flags: tuple[bool, bool, bool, bool] | None = None
+        self._server_lost = False
+        self._stepped = False
+        self._wall_prev: float | None = None
+        self._slot: float | None = None
+
+    # ------------------------------------------------------------------ events
+
+    def emit(self, kind: EventKind, message: str, **data: Any) -> None:
+        """Queue one event; a full queue drops it with a log line (the loop never blocks)."""
+        try:
+            self._events.put_nowait(WorkerEvent(kind, self._t, self.cycles, message, data))
+        except queue.Full:
+            _log.error("event queue full, dropped: %s %s", kind.value, message)
+
+    def _set_session(self, new: session.Session) -> None:
+        old = self.session
+        self.session = new
+        if new.state is not old.state or new.plan_id != old.plan_id:
+            summary = session_summary(new)
+            cause = f" ({new.cause})" if new.cause else ""
+            self.emit(
+                EventKind.SESSION,
+                f"session {old.state.value} -> {new.state.value}{cause}",
+                **summary,
+            )
+
+    def _apply(self, event: session.Event) -> None:
+        self._set_session(session.apply(self.session, event, self._t))
+
+    # ------------------------------------------------------------------ the cycle
+
+    def cycle(self, t: float) -> None:
+        """One control cycle at robot time ``t`` (module docstring)."""
+        wall = time.perf_counter()
+        self._t = t
+        self._worker_beat.value = time.monotonic()
+        cycle_s = math.nan if self._wall_prev is None else wall - self._wall_prev
+        late_s = self._lateness(wall)
+        self._wall_prev = wall
+        step: ctl.Step | None = None
+        sent_at = math.nan
+        self._stepped = False  # one controller step per cycle (a command's or the loop's)
+        try:
+            measurement = self._measure(t)
+            self._take_commands(measurement)
+            self._check_server(measurement)
+            self._check_robot(measurement)
+            tick = session.tick(self.session, t)
+            if tick is not self.session:
+                self._set_session(tick)
+                self._follow_session(measurement)
+            step = self._last_step if self._stepped else self._control(measurement)
+            sent_at = time.perf_counter()
+        finally:
+            self._publish(t, wall, cycle_s, late_s, step, sent_at)
+            self.cycles += 1
+
+    def _lateness(self, wall: float) -> float:
+        """How far this cycle started after its slot on the period grid [s] (≥ 0); a cycle
+        more than a whole period late re-anchors the grid (it is counted, not repeated)."""
+        period = self.config.period_s
+        if self._slot is None:
+            self._slot = wall
+            return 0.0
+        self._slot += period
+        late = wall - self._slot
+        if late > period:
+            self._slot = wall
+        return max(late, 0.0)
+
+    def _measure(self, t: float) -> ctl.Measurement | None:
+        try:
+            return read(self.robot, self.tracker, t)
+        except CoilPilotError as exc:
+            self._halt(f"robot readings unusable: {exc}", robot=True)
+            return None
+
+    # ------------------------------------------------------------------ commands
+
+    def _take_commands(self, measurement: ctl.Measurement | None) -> None:
+        for _ in range(self.config.commands_per_cycle):
+            try:
+                envelope = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            if not isinstance(envelope, Envelope):
+                self.emit(EventKind.ERROR, f"not a command envelope: {type(envelope).__name__}")
+                continue
+            try:
+                self._command(envelope.command, measurement)
+            except _Stopping:
+                self._reply(envelope.command_id, None)
+                raise
+            except CoilPilotError as exc:
+                self._reply(envelope.command_id, str(exc))
+            else:
+                self._reply(envelope.command_id, None)
+
+    def _reply(self, command_id: int, error: str | None) -> None:
+        self.emit(
+            EventKind.REPLY,
+            "accepted" if error is None else error,
+            command_id=command_id,
+            ok=error is None,
+            error=error,
+            session=session_summary(self.session),
+        )
+
+    def _command(self, command: object, measurement: ctl.Measurement | None) -> None:
+        if isinstance(command, Shutdown):
+            self._halt(f"shutdown: {command.reason}", robot=False)
+            self.running = False
+            raise _Stopping
+        if isinstance(command, Prepare):
+            self._prepare(command)
+        elif isinstance(command, RequestPlan):
+            self._plan(command, measurement)
+        elif isinstance(command, OPERATOR_EVENTS):
+            self._operator(command, measurement)
+        else:
+            raise InvalidInput(
+                f"unknown command {type(command).__name__}; allowed: Prepare, RequestPlan, "
+                f"Shutdown, {', '.join(k.__name__ for k in OPERATOR_EVENTS)}"
+            )
+
+    def _prepare(self, command: Prepare) -> None:
+        s = self.session
+        if s.state in session.MOVING_STATES:
+            raise InvalidInput(
+                f"cannot change the setup while the robot moves (session {s.state.value})"
+            )
+        changes: list[session.Event] = []
+        if s.calibration_id != command.calibration_id:
+            changes.append(session.Calibrated(command.calibration_id))
+        if s.registration_id != command.registration_id:
+            changes.append(session.Registered(command.registration_id))
+        if s.target_id != command.target_id or changes:
+            changes.append(session.TargetSet(command.target_id))
+        new = s
+        for event in changes:  # all or nothing
+            new = session.apply(new, event, self._t)
+        self._set_session(new)
+        self._setup, self._params, self._pending = command.setup, command.params, None
+
+    def _plan(self, command: RequestPlan, measurement: ctl.Measurement | None) -> None:
+        if self._setup is None:
+            raise InvalidInput("no setup: send Prepare (calibration, registration, target) first")
+        if measurement is None:
+            raise InvalidInput("cannot plan: the robot's readings are unusable")
+        allowed = session.allowed(self.session)
+        if session.PlanReady not in allowed:
+            raise session.IllegalTransition(
+                self.session.state, session.PlanReady(command.plan_id), allowed
+            )
+        begin = ctl.start_at_contact if command.start_in_contact else ctl.start
+        pending = begin(self._setup, self._params, measurement)
+        self._apply(session.PlanReady(command.plan_id, command.start_in_contact))
+        self._pending = pending
+        self.emit(
+            EventKind.PLAN,
+            f"plan {command.plan_id}: {pending.plan.duration if pending.plan else 0.0:.1f} s",
+            **plan_preview(command.plan_id, pending, self._setup, measurement),
+        )
+
+    def _operator(self, event: session.Event, measurement: ctl.Measurement | None) -> None:
+        before = self.session
+        self._apply(event)
+        if isinstance(event, session.Confirm):
+            self._confirm(measurement)
+        elif self.session is not before:
+            self._follow_session(measurement)
+
+    def _confirm(self, measurement: ctl.Measurement | None) -> None:
+        pending = self._pending
+        if pending is None or measurement is None:
+            self._halt("confirmed without a plan or readings (internal error)", robot=False)
+            return
+        # Plan time 0 is now: the preview may have waited for the operator.
+        t = measurement.t_s
+        self._state = ctl.rebase(pending, t, self._params.period_s)
+        self._pending = None
+
+    def _follow_session(self, measurement: ctl.Measurement | None) -> None:
+        """Make the controller do what the session's new state means (hold, resume,
+        retract, stop) and send the commands that takes."""
+        state, s = self._state, self.session
+        if state is None:
+            return
+        if s.state is session.SessionState.HOLD and not state.operator_hold:
+            self._state = ctl.hold(state)
+        elif s.state in session.HOLDABLE_STATES and state.operator_hold:
+            self._state = ctl.resume(state)
+        elif s.state is session.SessionState.RETRACTING and state.phase not in (
+            ctl.Phase.RETRACT,
+            ctl.Phase.DONE,
+            ctl.Phase.FAULT,
+        ):
+            if measurement is None:
+                self._send_step(ctl.stop(state, self._params, "retract without readings"))
+            else:
+                why = s.cause or "retract requested by the operator"
+                self._send_step(ctl.retract(state, measurement, self._params, why))
+        elif s.state is session.SessionState.FAULT and state.phase not in (
+            ctl.Phase.DONE,
+            ctl.Phase.FAULT,
+        ):
+            self._send_step(ctl.stop(state, self._params, s.cause or "stopped"))
+        elif s.state in session.SETUP_STATES | {session.SessionState.DONE}:
+            self._state = None if state.phase in (ctl.Phase.DONE, ctl.Phase.FAULT) else state
+
+    # ------------------------------------------------------------------ supervision
+
+    def _check_server(self, measurement: ctl.Measurement | None) -> None:
+        age = time.monotonic() - self._server_beat.value
+        if age <= self.config.server_timeout_s:
+            self._server_lost = False
+            return
+        if age > ORPHAN_AFTER_S:
+            self._halt(f"server gone for {age:.0f} s: worker ending", robot=False)
+            self.running = False
+            raise _Stopping
+        if self._server_lost:
+            return
+        self._server_lost = True
+        limit = self.config.server_timeout_s
+        message = f"server heartbeat {age:.2f} s old (limit {limit:g} s): robot stopped"
+        self.emit(EventKind.SERVER_LOST, message, age_s=age, threshold_s=limit)
+        if self.session.state in session.MOVING_STATES:
+            self._apply(session.WorkerLost())
+            self._follow_session(measurement)
+
+    def _check_robot(self, measurement: ctl.Measurement | None) -> None:
+        status = self.robot.status()
+        flags = (
+            status.connected,
+            status.program_running,
+            status.protective_stopped,
+            status.emergency_stopped,
+        )
+        if flags != self._robot_flags:
+            self._robot_flags = flags
+            self.emit(
+                EventKind.ROBOT,
+                f"robot: connected={status.connected}, program running="
+                f"{status.program_running}, safety mode {status.safety_mode.name}, runtime "
+                f"{status.runtime_state.name}",
+                connected=status.connected,
+                program_running=status.program_running,
+                safety_mode=status.safety_mode.name,
+                runtime_state=status.runtime_state.name,
+            )
+        if not status.can_move and self.session.state in session.MOVING_STATES:
+            cause = (
+                "emergency stop"
+                if status.emergency_stopped
+                else "protective stop"
+                if status.protective_stopped
+                else "robot connection lost"
+                if not status.connected
+                else "robot program not running"
+            )
+            self._apply(session.RobotStopped(f"the robot reports {cause}"))
+            self._follow_session(measurement)
+
+    def _halt(self, cause: str, *, robot: bool) -> None:
+        """Stop the robot and put the session in FAULT (if it was moving) with ``cause``."""
+        if self.session.state in session.MOVING_STATES:
+            event: session.Event = session.RobotStopped(cause) if robot else session.Stop()
+            self._apply(event)
+        if self._state is not None and self._state.phase not in (ctl.Phase.DONE, ctl.Phase.FAULT):
+            self._send_step(ctl.stop(self._state, self._params, cause))
+
+    # ------------------------------------------------------------------ control
+
+    def _control(self, measurement: ctl.Measurement | None) -> ctl.Step | None:
+        state, setup = self._state, self._setup
+        if (
+            measurement is None
+            or state is None
+            or setup is None
+            or state.phase in (ctl.Phase.DONE, ctl.Phase.FAULT)
+            or self.session.state not in session.MOVING_STATES
+        ):
+            if not self.robot.kick_watchdog():
+                _log.debug("kickWatchdog refused (robot stopped)")
+            return None
+        result = ctl.step(setup, self._params, state, measurement)
+        self._send_step(result)
+        return result
+
+    def _send_step(self, result: ctl.Step) -> None:
+        previous = self._state
+        self._state = result.state
+        self._last_step = result
+        self._stepped = True
+        refused = send_all(self.robot, result.commands)
+        for line in result.events:
+            self.emit(EventKind.CONTROLLER, line)
+        self._report_violations(result)
+        if previous is not None:
+            event = session.event_for_phase(
+                previous.phase,
+                result.state.phase,
+                cause=result.state.cause,
+                reaction=result.verdict.reaction,
+            )
+            if event is not None:
+                self._apply(event)
+        if refused is not None:
+            self._apply(session.RobotStopped(refused.message))
+            if self._state.phase not in (ctl.Phase.DONE, ctl.Phase.FAULT):
+                self._state = ctl.stop(self._state, self._params, refused.message).state
+            make_safe(self.robot)
+
+    def _report_violations(self, result: ctl.Step) -> None:
+        """A SAFETY event when a violation kind begins (not every cycle it lasts)."""
+        kinds = frozenset(v.kind.value for v in result.verdict.violations)
+        for violation in result.verdict.violations:
+            if violation.kind.value not in self._active_violations:
+                self.emit(
+                    EventKind.SAFETY,
+                    violation.message,
+                    violation=violation.kind.value,
+                    reaction=violation.reaction.name,
+                    measured=violation.measured,
+                    threshold=violation.threshold,
+                    unit=violation.unit,
+                )
+                if violation.reaction >= Reaction.RETRACT and self.session.state in (
+                    session.MOVING_STATES
+                ):
+                    self._apply(session.SafetyTrip(violation.message, violation.reaction))
+        self._active_violations = kinds
+
+    # ------------------------------------------------------------------ telemetry
+
+    def _publish(
+        self,
+        t: float,
+        wall: float,
+        cycle_s: float,
+        late_s: float,
+        step: ctl.Step | None,
+        sent_at: float,
+    ) -> None:
+        seq = self.cycles
+        row = self.ring.slot(seq)
+        frame = self.tracker.latest_frame()
+        state = self._state
+        row["seq"], row["t_s"], row["cycle"] = seq, t, seq
+        row["session_state"] = _STATE_CODE[self.session.state]
+        row["phase"] = _PHASE_CODE[None if state is None else state.phase]
+        flags = Flag(0)
+        try:
+            row["tcp_pose"] = self.robot.tcp_pose()
+            row["wrench_meas"] = self.robot.tcp_force()
+        except CoilPilotError:
+            row["tcp_pose"] = row["wrench_meas"] = math.nan
+        frame_number = -1 if frame is None else frame.frame_number
+        row["tracker_frame"] = frame_number
+        row["coil_marker"], coil_ok = _marker(frame, self.config.coil_tool)
+        row["head_marker"], head_ok = _marker(frame, self.config.head_tool)
+        new_frame = frame_number > self._last_frame
+        if new_frame:
+            self._last_frame = frame_number
+            self._fresh_until = t + 0.05  # 3 frames at 60 Hz
+        flags |= Flag.TRACKING_FRESH if t <= self._fresh_until else Flag(0)
+        flags |= Flag.COIL_VISIBLE if coil_ok else Flag(0)
+        flags |= Flag.HEAD_VISIBLE if head_ok else Flag(0)
+        row["target_pose"] = math.nan if state is None else matrix_to_ur_pose(state.T_base_target)
+        row["wrench_cmd"] = math.nan
+        for name in ("e_m", "e_n_m", "e_p_m", "theta_rad", "force_cmd_n", "force_meas_n"):
+            row[name] = math.nan
+        row["tau_over_fc_m"] = math.nan
+        if step is not None:
+            for command in step.commands:
+                if isinstance(command, ForceMode):
+                    row["wrench_cmd"] = command.command.wrench
+                    flags |= Flag.FORCE_MODE
+            metrics = step.metrics
+            if metrics is not None:
+                row["e_m"], row["e_n_m"], row["e_p_m"] = metrics.e, metrics.e_n, metrics.e_p
+                row["theta_rad"] = metrics.theta
+                row["force_cmd_n"] = metrics.commanded_force
+                row["force_meas_n"] = metrics.contact_force
+                if metrics.torque_force_ratio is not None:
+                    row["tau_over_fc_m"] = metrics.torque_force_ratio
+            if not step.verdict.safe:
+                flags |= Flag.SAFETY_TRIP
+            if step.verdict.reaction >= Reaction.HOLD:
+                flags |= Flag.HOLD
+        if state is not None and state.phase is ctl.Phase.CONTACT:
+            flags |= Flag.IN_CONTACT
+            if not state.operator_hold:
+                flags |= Flag.COMPENSATION_ON
+        if state is not None and state.operator_hold:
+            flags |= Flag.HOLD
+        if self._robot_flags is not None and self.robot_can_move():
+            flags |= Flag.ROBOT_CAN_MOVE
+        if not self._server_lost:
+            flags |= Flag.SERVER_ALIVE
+        row["flags"] = int(flags)
+        row["cycle_s"] = cycle_s
+        row["late_s"] = late_s
+        done = time.perf_counter()
+        row["compute_s"] = done - wall
+        latency = math.nan
+        if new_frame and frame is not None and step is not None and step.commands:
+            # Both on the robot's clock: the twin's frames arrive on its simulated clock.
+            latency = t + (sent_at - wall) - frame.t_received_ns * 1e-9
+        row["tracker_to_command_s"] = latency
+        self.ring.publish(seq)
+
+    def robot_can_move(self) -> bool:
+        """The robot's last status allowed motion (connected, program running, no stop)."""
+        flags = self._robot_flags
+        return flags is not None and flags[0] and flags[1] and not (flags[2] or flags[3])
+
+
+def _marker(frame: TrackerFrame | None, tool: str) -> tuple[np.ndarray, bool]:
+    """``[x, y, z, qw, qx, qy, qz]`` of a tool in the camera frame, NaN when not usable."""
+    if frame is None or tool not in frame.tools:
+        return np.full(7, math.nan), False
+    pose = frame.tools[tool]
+    if pose.status is ToolStatus.MISSING or not pose.visible:
+        return np.full(7, math.nan), False
+    T = pose.T_cam_tool
+    return np.concatenate((T[:3, 3], quat_from_matrix(T[:3, :3]))), pose.status is ToolStatus.OK
+
+
+def plan_preview(
+    plan_id: int,
+    state: ctl.ControllerState,
+    setup: ctl.Setup,
+    measurement: ctl.Measurement,
+    dt_s: float = 0.05,
+) -> dict[str, Any]:
+    """What the operator sees before confirming: duration, path (base, m), and the smallest
+    clearance of the path from the keep-out sphere before phase 3 (negative: inside)."""
+    plan = state.plan
+    if plan is None:
+        return {"plan_id": plan_id, "duration_s": 0.0, "clearance_m": None, "path": []}
+    samples = plan.sample(dt_s)
+    points = samples.position
+    T_base_marker = state.T_base_target @ setup.T_target_marker
+    centre = T_base_marker[:3, :3] @ setup.sphere_centre_marker + T_base_marker[:3, 3]
+    free = samples.phase <= 2
+    distances = np.linalg.norm(points[free] - centre, axis=1) - setup.sphere_radius
+    return {
+        "plan_id": plan_id,
+        "phase": state.phase.value,
+        "duration_s": float(plan.duration),
+        "clearance_m": float(distances.min()) if distances.size else None,
+        "start": measurement.T_base_tool[:3, 3].tolist(),
+        "target": state.T_base_target[:3, 3].tolist(),
+        "sphere_centre": centre.tolist(),
+        "sphere_radius": setup.sphere_radius,
+        "path": points[:: max(1, len(points) // 200)].round(5).tolist(),
+    }
+
+
+def worker_main(
+    factory: BackendFactory,
+    config: WorkerConfig,
+    ring_name: str,
+    commands: _Queue,
+    events: _Queue,
+    server_beat: _Beat,
+    worker_beat: _Beat,
+) -> None:
+    """The worker process's entry point (module docstring)."""
+    ring = TelemetryRing.attach(ring_name)
+    robot: Robot | None = None
+    tracker: Tracker | None = None
+    worker: Worker | None = None
+
+    def report(kind: EventKind, message: str, **data: Any) -> None:
+        t, cycle = (0.0, 0) if worker is None else (worker._t, worker.cycles)
+        try:
+            events.put_nowait(WorkerEvent(kind, t, cycle, message, data))
+        except queue.Full:
+            _log.error("event queue full, dropped: %s %s", kind.value, message)
+
+    try:
+        robot, tracker = factory()
+        worker = Worker(robot, tracker, config, ring, commands, events, server_beat, worker_beat)
+        report(
+            EventKind.READY,
+            f"worker ready: robot {type(robot).__name__}, tracker {type(tracker).__name__}",
+            robot=type(robot).__name__,
+            tracker=type(tracker).__name__,
+            session=session_summary(worker.session),
+        )
+        while worker.running:
+            t = robot.init_period()
+            try:
+                worker.cycle(t)
+            except _Stopping:
+                break
+            robot.wait_period(t)
+    except BaseException as exc:
+        _log.exception("worker failed")
+        report(EventKind.ERROR, f"worker failed: {type(exc).__name__}: {exc}")
+        if not isinstance(exc, Exception):
+            raise
+    finally:
+        if robot is not None:
+            make_safe(robot)
+            _close(robot.close, "robot")
+        if tracker is not None:
+            _close(tracker.close, "tracker")
+        report(EventKind.EXIT, "worker stopped; robot made safe")
+        ring.close()
+
+
+def _close(close: Callable[[], None], what: str) -> None:
+    try:
+        close()
+    except Exception:
+        _log.exception("closing the %s failed", what)
