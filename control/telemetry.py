@@ -96,6 +96,10 @@ class Flag(enum.IntFlag):
     """The safety supervisor reported a violation this cycle."""
     HOLD = 512
     """Paused by the operator or held by the safety layer."""
+    BLOCKING = 1024
+    """This cycle sent a blocking command (stopL, forceModeStop, zeroFtSensor, the
+    compliance settings: ≈ 8-15 ms on a UR), so the next cycle starts late by design; they
+    are sent only on phase changes and stops."""
 
 
 @dataclass(frozen=True)

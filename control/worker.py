@@ -28,8 +28,10 @@ Time figures of a row (``cycle_s``, ``compute_s``, ``late_s``) are on the wall c
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
+import os
 import queue
 import time
 from collections.abc import Callable
@@ -101,6 +103,10 @@ class WorkerConfig:
             cycle; the queue is bounded by the link).
         session: the session's time limits.
         head_tool, coil_tool: the tracker's tool names of the headband and coil markers.
+        realtime_priority: SCHED_FIFO priority (1-99) the worker asks the OS for, or None.
+            Needs CAP_SYS_NICE (or root); refused, the worker runs at normal priority and
+            logs a warning. 10: above every normal process, below the kernel's own
+            real-time threads.
     """
 
     period_s: float = CONTROL_PERIOD_S
@@ -109,6 +115,7 @@ class WorkerConfig:
     session: session.SessionParams = field(default_factory=session.SessionParams)
     head_tool: str = "head"
     coil_tool: str = "coil"
+    realtime_priority: int | None = 10
 
     def __post_init__(self) -> None:
         for name in ("period_s", "server_timeout_s"):
@@ -118,6 +125,13 @@ class WorkerConfig:
         count = self.commands_per_cycle
         if isinstance(count, bool) or not isinstance(count, int) or count < 1:
             raise InvalidInput(f"WorkerConfig.commands_per_cycle must be >= 1, got {count!r}")
+        priority = self.realtime_priority
+        if priority is not None and (
+            isinstance(priority, bool) or not isinstance(priority, int) or not 1 <= priority <= 99
+        ):
+            raise InvalidInput(
+                f"WorkerConfig.realtime_priority must be None or an int in 1-99, got {priority!r}"
+            )
 
 
 class _Stopping(Exception):
@@ -157,7 +171,6 @@ class Worker:
         self._server_lost = False
         self._stepped = False
         self._wall_prev: float | None = None
-        self._slot: float | None = None
 
     # ------------------------------------------------------------------ events
 
@@ -191,7 +204,7 @@ class Worker:
         self._t = t
         self._worker_beat.value = time.monotonic()
         cycle_s = math.nan if self._wall_prev is None else wall - self._wall_prev
-        late_s = self._lateness(wall)
+        late_s = self._lateness(cycle_s)
         self._wall_prev = wall
         step: ctl.Step | None = None
         sent_at = math.nan
@@ -211,18 +224,13 @@ class Worker:
             self._publish(t, wall, cycle_s, late_s, step, sent_at)
             self.cycles += 1
 
-    def _lateness(self, wall: float) -> float:
-        """How far this cycle started after its slot on the period grid [s] (≥ 0); a cycle
-        more than a whole period late re-anchors the grid (it is counted, not repeated)."""
-        period = self.config.period_s
-        if self._slot is None:
-            self._slot = wall
+    def _lateness(self, cycle_s: float) -> float:
+        """How far this cycle started after its slot [s] (≥ 0). The slot is one period after
+        the previous cycle's start: the UR's ``waitPeriod`` (and the twin's pacing) schedule
+        each period from the start of the one before, never in a burst to catch up."""
+        if math.isnan(cycle_s):
             return 0.0
-        self._slot += period
-        late = wall - self._slot
-        if late > period:
-            self._slot = wall
-        return max(late, 0.0)
+        return max(cycle_s - self.config.period_s, 0.0)
 
     def _measure(self, t: float) -> ctl.Measurement | None:
         try:
@@ -541,6 +549,8 @@ class Worker:
                 row["force_meas_n"] = metrics.contact_force
                 if metrics.torque_force_ratio is not None:
                     row["tau_over_fc_m"] = metrics.torque_force_ratio
+            if step.state.blocked:
+                flags |= Flag.BLOCKING
             if not step.verdict.safe:
                 flags |= Flag.SAFETY_TRIP
             if step.verdict.reaction >= Reaction.HOLD:
@@ -638,6 +648,7 @@ def worker_main(
             _log.error("event queue full, dropped: %s %s", kind.value, message)
 
     try:
+        scheduling = _realtime(config.realtime_priority)
         robot, tracker = factory()
         worker = Worker(robot, tracker, config, ring, commands, events, server_beat, worker_beat)
         report(
@@ -645,8 +656,13 @@ def worker_main(
             f"worker ready: robot {type(robot).__name__}, tracker {type(tracker).__name__}",
             robot=type(robot).__name__,
             tracker=type(tracker).__name__,
+            scheduling=scheduling,
             session=session_summary(worker.session),
         )
+        # What exists now lives as long as the process: keep it out of the collector's
+        # work, so that a full collection in the loop scans only what the loop made.
+        gc.collect()
+        gc.freeze()
         while worker.running:
             t = robot.init_period()
             try:
@@ -667,6 +683,20 @@ def worker_main(
             _close(tracker.close, "tracker")
         report(EventKind.EXIT, "worker stopped; robot made safe")
         ring.close()
+
+
+def _realtime(priority: int | None) -> str:
+    """Ask for SCHED_FIFO at ``priority``; returns what the process got, in words."""
+    if priority is None:
+        return "normal (real-time priority not requested)"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError, AttributeError) as exc:
+        _log.warning(
+            "real-time priority %d refused (%s): running at normal priority", priority, exc
+        )
+        return f"normal (SCHED_FIFO {priority} refused: {exc})"
+    return f"SCHED_FIFO {priority}"
 
 
 def _close(close: Callable[[], None], what: str) -> None:

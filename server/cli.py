@@ -6,7 +6,8 @@ Subcommands:
     experiment  ``paper``: the paper's E1-E5 on the twin (sim.paper) into a directory
                 (results.json, report.md, plots); ``run SCENARIO.toml``: one run from a
                 scenario file (docs/scenarios.md) into a directory (metrics.json, plots).
-    bench       ``twin``: the twin's speed with the controller in the loop, as JSON.
+    bench       ``twin``: the twin's speed with the controller in the loop; ``loop``: the
+                controller worker's 500 Hz timing on the twin; both as JSON.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from bench import twin
+from bench import loop, twin
 from bench.report import emit
 from control.errors import CoilPilotError
 from server.demo import DemoConfig, format_report, run_demo
@@ -85,7 +86,30 @@ def _parser() -> argparse.ArgumentParser:
     twin.add_argument(
         "--no-paper", action="store_true", help="skip timing `experiment paper` (~2 min)"
     )
+    loop_bench = target.add_parser(
+        "loop",
+        help="the controller worker's 500 Hz timing with the twin in the loop",
+        description="Run the worker process on the twin paced to the wall clock through a "
+        "full session into force control; report rate, period, compute percentiles, late "
+        "cycles, CPU and tracker-to-command latency (bench/loop.py), and the same lateness "
+        "count for a trivial loop on this machine.",
+    )
+    loop_bench.add_argument("--seconds", type=_seconds, default=30.0, help="wall time [s]")
+    loop_bench.add_argument(
+        "--baseline-s", type=float, default=10.0, help="trivial-loop baseline [s] (0: none)"
+    )
+    loop_bench.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     return parser
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number of seconds, got {text!r}") from None
+    if not 2.0 <= value <= 3600.0:
+        raise argparse.ArgumentTypeError(f"must be in [2, 3600] s, got {value:g}")
+    return value
 
 
 def _fail(command: str, exc: Exception) -> int:
@@ -124,6 +148,17 @@ def _experiment(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
+    if args.bench == "loop":
+        if not 0.0 <= args.baseline_s <= 600.0:
+            return _fail("bench loop", ValueError("--baseline-s must be in [0, 600]"))
+        try:
+            figures_loop = loop.measure(args.seconds)
+        except CoilPilotError as exc:
+            return _fail("bench loop", exc)
+        if args.baseline_s > 0.0:
+            figures_loop["baseline"] = loop.baseline(args.baseline_s)
+        emit(figures_loop, args.out)
+        return 0
     figures: dict[str, Any] = twin.measure(contact_s=3.0)
     report = {
         "rtf": figures["rtf_contact"],

@@ -141,6 +141,11 @@ class _Move:
     t0_s: float
 
 
+_SPIN_S = 0.0003
+"""[s] the end of each paced period is spun, not slept (Linux sleeps overshoot by 50-100 µs,
+more on a busy machine)."""
+
+
 def _trapezoid(distance: float, speed: float, acceleration: float, t: float) -> tuple[float, float]:
     """Fraction of ``distance`` covered and its rate [1/s] at time ``t`` of a trapezoidal
     (or, when too short, triangular) profile from rest to rest."""
@@ -718,11 +723,18 @@ class TwinRobot:
             self._pace()
 
     def _pace(self) -> None:
+        """Wait until the wall clock reaches the simulated time (as ur_rtde's waitPeriod:
+        sleep, then spin the last ``_SPIN_S`` so that a late wake-up of the OS's sleep does
+        not make the period long)."""
         now, sim = time.monotonic(), float(self._d.time)
         if self._wall_anchor is None or now > self._wall_anchor + sim:
             self._wall_anchor = now - sim  # never ahead of the wall clock, never a burst
             return
-        time.sleep(self._wall_anchor + sim - now)
+        deadline = self._wall_anchor + sim
+        if deadline - now > _SPIN_S:
+            time.sleep(deadline - now - _SPIN_S)
+        while time.monotonic() < deadline:
+            pass
 
     def _refresh(self) -> None:
         """Kinematics, Jacobian, TCP speed and the F/T sample at the present state."""

@@ -34,3 +34,30 @@ def test_twin_benchmark_reaches_force_control_and_prints_its_figures(capsys):
     assert report["contact_cycles"] >= 90
     for key in ("rtf_contact", "twin_us_p50", "controller_us_p50", "rtf_run"):
         assert report[key] > 0
+
+
+def test_loop_benchmark_runs_the_worker_and_prints_its_figures(capsys, tmp_path):
+    from server import cli
+
+    out = tmp_path / "loop.json"
+    assert (
+        cli.main(["bench", "loop", "--seconds", "3", "--baseline-s", "1", "--out", str(out)]) == 0
+    )
+    report = json.loads(capsys.readouterr().out)
+    assert json.loads(out.read_text()) == report
+    assert report["lost"] == 0 and report["cycles"] > 500
+    assert report["phase_cycles"]["approach"] > 0  # the session really moved the robot
+    for key in ("hz", "period_ms_p50", "compute_ms_p99", "compute_ms_p999", "cpu_percent"):
+        assert report[key] > 0
+    assert report["late_cycles_over_1ms"] >= 0
+    assert report["baseline"]["seconds"] == 1
+
+
+def test_loop_benchmark_refuses_a_bad_duration(capsys):
+    import pytest
+
+    from server import cli
+
+    with pytest.raises(SystemExit):
+        cli.main(["bench", "loop", "--seconds", "0.5"])
+    assert "must be in [2, 3600]" in capsys.readouterr().err
