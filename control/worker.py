@@ -73,6 +73,22 @@ PHASE_CODES: tuple[ctl.Phase | None, ...] = (None, *ctl.Phase)
 """Telemetry ``phase`` code -> controller phase (0: no controller running)."""
 SESSION_STATE_CODES: tuple[session.SessionState, ...] = tuple(session.SessionState)
 """Telemetry ``session_state`` code -> session state."""
+# Flag bits as plain ints: IntFlag arithmetic costs ~1 µs per operation in the 500 Hz path.
+_FRESH, _COIL_VISIBLE, _HEAD_VISIBLE = (
+    Flag.TRACKING_FRESH.value,
+    Flag.COIL_VISIBLE.value,
+    Flag.HEAD_VISIBLE.value,
+)
+_FORCE_MODE, _BLOCKING, _SAFETY_TRIP = (
+    Flag.FORCE_MODE.value,
+    Flag.BLOCKING.value,
+    Flag.SAFETY_TRIP.value,
+)
+_HOLD, _IN_CONTACT = Flag.HOLD.value, Flag.IN_CONTACT.value
+_COMPENSATION_ON, _ROBOT_CAN_MOVE = Flag.COMPENSATION_ON.value, Flag.ROBOT_CAN_MOVE.value
+_SERVER_ALIVE = Flag.SERVER_ALIVE.value
+_NO_MARKER = (np.full(7, math.nan), False)
+
 ORPHAN_AFTER_S = 10.0
 """[s] a server heartbeat this old means the server process is gone: the worker, having
 stopped the robot when the heartbeat first went stale, ends itself."""
@@ -170,6 +186,8 @@ class Worker:
         self._robot_flags: tuple[bool, bool, bool, bool] | None = None
         self._server_lost = False
         self._stepped = False
+        self._coil: tuple[np.ndarray, bool] = _NO_MARKER
+        self._head: tuple[np.ndarray, bool] = _NO_MARKER
         self._wall_prev: float | None = None
 
     # ------------------------------------------------------------------ events
@@ -514,7 +532,6 @@ class Worker:
         row["seq"], row["t_s"], row["cycle"] = seq, t, seq
         row["session_state"] = _STATE_CODE[self.session.state]
         row["phase"] = _PHASE_CODE[None if state is None else state.phase]
-        flags = Flag(0)
         try:
             row["tcp_pose"] = self.robot.tcp_pose()
             row["wrench_meas"] = self.robot.tcp_force()
@@ -522,15 +539,17 @@ class Worker:
             row["tcp_pose"] = row["wrench_meas"] = math.nan
         frame_number = -1 if frame is None else frame.frame_number
         row["tracker_frame"] = frame_number
-        row["coil_marker"], coil_ok = _marker(frame, self.config.coil_tool)
-        row["head_marker"], head_ok = _marker(frame, self.config.head_tool)
         new_frame = frame_number > self._last_frame
-        if new_frame:
+        if new_frame:  # the markers change at the tracker's rate, not the loop's
             self._last_frame = frame_number
             self._fresh_until = t + 0.05  # 3 frames at 60 Hz
-        flags |= Flag.TRACKING_FRESH if t <= self._fresh_until else Flag(0)
-        flags |= Flag.COIL_VISIBLE if coil_ok else Flag(0)
-        flags |= Flag.HEAD_VISIBLE if head_ok else Flag(0)
+            self._coil = _marker(frame, self.config.coil_tool)
+            self._head = _marker(frame, self.config.head_tool)
+        row["coil_marker"], coil_ok = self._coil
+        row["head_marker"], head_ok = self._head
+        flags = _FRESH if t <= self._fresh_until else 0
+        flags |= _COIL_VISIBLE if coil_ok else 0
+        flags |= _HEAD_VISIBLE if head_ok else 0
         row["target_pose"] = math.nan if state is None else matrix_to_ur_pose(state.T_base_target)
         row["wrench_cmd"] = math.nan
         for name in ("e_m", "e_n_m", "e_p_m", "theta_rad", "force_cmd_n", "force_meas_n"):
@@ -540,7 +559,7 @@ class Worker:
             for command in step.commands:
                 if isinstance(command, ForceMode):
                     row["wrench_cmd"] = command.command.wrench
-                    flags |= Flag.FORCE_MODE
+                    flags |= _FORCE_MODE
             metrics = step.metrics
             if metrics is not None:
                 row["e_m"], row["e_n_m"], row["e_p_m"] = metrics.e, metrics.e_n, metrics.e_p
@@ -550,22 +569,22 @@ class Worker:
                 if metrics.torque_force_ratio is not None:
                     row["tau_over_fc_m"] = metrics.torque_force_ratio
             if step.state.blocked:
-                flags |= Flag.BLOCKING
+                flags |= _BLOCKING
             if not step.verdict.safe:
-                flags |= Flag.SAFETY_TRIP
+                flags |= _SAFETY_TRIP
             if step.verdict.reaction >= Reaction.HOLD:
-                flags |= Flag.HOLD
+                flags |= _HOLD
         if state is not None and state.phase is ctl.Phase.CONTACT:
-            flags |= Flag.IN_CONTACT
+            flags |= _IN_CONTACT
             if not state.operator_hold:
-                flags |= Flag.COMPENSATION_ON
+                flags |= _COMPENSATION_ON
         if state is not None and state.operator_hold:
-            flags |= Flag.HOLD
+            flags |= _HOLD
         if self._robot_flags is not None and self.robot_can_move():
-            flags |= Flag.ROBOT_CAN_MOVE
+            flags |= _ROBOT_CAN_MOVE
         if not self._server_lost:
-            flags |= Flag.SERVER_ALIVE
-        row["flags"] = int(flags)
+            flags |= _SERVER_ALIVE
+        row["flags"] = flags
         row["cycle_s"] = cycle_s
         row["late_s"] = late_s
         done = time.perf_counter()
@@ -586,10 +605,10 @@ class Worker:
 def _marker(frame: TrackerFrame | None, tool: str) -> tuple[np.ndarray, bool]:
     """``[x, y, z, qw, qx, qy, qz]`` of a tool in the camera frame, NaN when not usable."""
     if frame is None or tool not in frame.tools:
-        return np.full(7, math.nan), False
+        return _NO_MARKER
     pose = frame.tools[tool]
     if pose.status is ToolStatus.MISSING or not pose.visible:
-        return np.full(7, math.nan), False
+        return _NO_MARKER
     T = pose.T_cam_tool
     return np.concatenate((T[:3, 3], quat_from_matrix(T[:3, :3]))), pose.status is ToolStatus.OK
 

@@ -141,9 +141,12 @@ class _Move:
     t0_s: float
 
 
-_SPIN_S = 0.0003
-"""[s] the end of each paced period is spun, not slept (Linux sleeps overshoot by 50-100 µs,
-more on a busy machine)."""
+_SPIN_S = 0.0012
+"""[s] the end of each paced period is spun, not slept. Linux sleeps overshoot by 50-100 µs
+(more on a busy VM), and a core that slept through most of the period runs the next cycle
+cold: measured with ``coilpilot bench loop`` on the 2-core CI machine, 0.3 ms of spin gave
+compute p50/p99 0.33/0.59 ms and 11 late cycles in 20 s; 1.2 ms gave 0.28/0.48 ms and 3, at
+83 % instead of 41 % of one core. A real-time loop trades CPU for determinism."""
 
 
 def _trapezoid(distance: float, speed: float, acceleration: float, t: float) -> tuple[float, float]:
