@@ -101,6 +101,10 @@ class Setup:
         up_marker: (3,) the head's superior axis in the head-marker frame.
         target_id: the operator's treatment target (force budgets are per target).
         head_tool: the headband marker's tracker tool name.
+        T_tool_marker: (4, 4) the coil marker in the tool (TCP) frame, from the hand-eye part
+            of the calibration, or None; with it the supervisor checks every tracker frame
+            that the coil marker is where the calibration says (SAFETY.md req 6).
+        coil_tool: the coil marker's tracker tool name.
     """
 
     T_base_cam: Transform
@@ -110,6 +114,8 @@ class Setup:
     up_marker: Vec3
     target_id: int = 1
     head_tool: str = "head"
+    T_tool_marker: Transform | None = None
+    coil_tool: str = "coil"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "T_base_cam", validate_transform(self.T_base_cam, "T_base_cam"))
@@ -122,6 +128,15 @@ class Setup:
         object.__setattr__(self, "up_marker", as_vec3(self.up_marker, "up_marker"))
         if not (math.isfinite(self.sphere_radius) and self.sphere_radius > 0.0):
             raise InvalidInput(f"sphere_radius must be > 0 m, got {self.sphere_radius}")
+        if self.T_tool_marker is not None:
+            object.__setattr__(
+                self, "T_tool_marker", validate_transform(self.T_tool_marker, "T_tool_marker")
+            )
+
+    @cached_property
+    def T_cam_base(self) -> Transform:  # noqa: N802 (frame names read like the math)
+        """(4, 4) the robot base in the camera frame, computed once."""
+        return invert(self.T_base_cam)
 
     @cached_property
     def T_target_marker(self) -> Transform:  # noqa: N802 (frame names read like the math)
@@ -439,10 +454,26 @@ def _step(
         sphere_centre=sphere_centre,
         sphere_radius=setup.sphere_radius,
         target_point=None if T_cam_marker is None else T_base_target[:3, 3],
+        coil_marker_predicted=None
+        if setup.T_tool_marker is None
+        else setup.T_cam_base @ T @ setup.T_tool_marker,
+        coil_tool=setup.coil_tool,
     )
     supervisor, verdict = supervise(
         state.supervisor, facts, measurement.frame, setup.head_tool, params.safety
     )
+    reaction = verdict.reaction
+    if (
+        contact_step is not None
+        and reaction >= Reaction.HOLD
+        and T_cam_marker is not None
+        and reaction < Reaction.STOP_REPLAN
+    ):
+        # Held in contact (a tracking or calibration doubt): adhesion and the torque law go
+        # on toward the last target from before the doubt; the head is not followed.
+        T_base_target = state.T_base_target
+        cycle = ForceCycleInput(T, T_base_target[:3, 3], measurement.wrench_base)
+        contact_step = force_torque_step(cycle, state.schedule, params.force)
     # The schedule's new state is taken now (one copy of the state per cycle); it only matters
     # in CONTACT, and a phase left for a fault or a retract never reads it again.
     state = replace(
@@ -452,7 +483,6 @@ def _step(
         T_base_target=T_base_target,
         schedule=state.schedule if contact_step is None else contact_step.state,
     )
-    reaction = verdict.reaction
 
     if reaction >= Reaction.PROTECTIVE_STOP:
         commands: tuple[Command, ...] = (StopL(params.stop_deceleration),)

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from control.arrays import Vec3
+from control.arrays import Transform, Vec3
 from control.safety import (
     ContactErrorTimer,
     ForceBudget,
@@ -37,6 +37,7 @@ from control.safety import (
     TrackingState,
     Violation,
     ViolationKind,
+    check_calibration_consistency,
     check_force_abort,
     check_head_motion,
     check_keep_out,
@@ -64,6 +65,14 @@ payload-compensated contact force"). 5 ms removes single-sample sensor noise and
 abort within a few milliseconds (safety.LowPass's docstring: every millisecond of lag delays
 it)."""
 
+CONSISTENCY_MAX_SPEED_MPS = 0.01
+"""The calibration-consistency check (SAFETY.md req 6) compares the coil marker a tracker
+frame measured with the one predicted from this cycle's TCP pose. The frame is ~15-30 ms old
+(exposure to arrival), so the check only runs while the filtered TCP speed is at most this:
+10 mm/s × 30 ms = 0.3 mm, well inside the 2 mm limit. That covers the final approach (≤ 10
+mm/s), zeroing, contact and standing still, where a wrong calibration would put the coil on
+the wrong place of a head; faster free motion away from the head is not checked."""
+
 HEAD_SPEED_WINDOW_S = 0.1
 """Shortest interval [s] over which the head speed is estimated. Frame to frame (1/60 s) the
 tracker's noise alone reads as head speed: 0.12 mm / 0.1° RMS on a marker ~0.1 m from the
@@ -86,6 +95,8 @@ class SupervisorState:
         head_frame: the newest one's frame number (-1: none yet).
         tcp_speed_mps: the low-passed TCP speed [m/s] (``SPEED_FILTER``).
         contact_force_n: the low-passed contact force [N] (``FORCE_FILTER``).
+        coil_frame: frame number of the last calibration-consistency evaluation (-1: none).
+        calibration: what that evaluation found (held until the next one).
     """
 
     budget: ForceBudget
@@ -95,6 +106,8 @@ class SupervisorState:
     head_frame: int = -1
     tcp_speed_mps: float = 0.0
     contact_force_n: float = 0.0
+    coil_frame: int = -1
+    calibration: tuple[Violation, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -117,6 +130,9 @@ class CycleFacts:
         sphere_centre: keep-out centre (3,), from the latest head pose.
         sphere_radius: keep-out radius [m].
         target_point: target point x_f (3,) from this cycle's headband frame, or None.
+        coil_marker_predicted: (4, 4) ``T_cam_marker`` of the coil marker predicted from the
+            calibration and this cycle's TCP pose, or None (no hand-eye result in the setup).
+        coil_tool: the coil marker's tracker tool name.
     """
 
     t_s: float
@@ -132,6 +148,8 @@ class CycleFacts:
     sphere_centre: Vec3
     sphere_radius: float
     target_point: Vec3 | None
+    coil_marker_predicted: Transform | None = None
+    coil_tool: str = "coil"
 
 
 def supervise(
@@ -190,6 +208,20 @@ def supervise(
         history = _trim((*history, (now, point)), now)
         head_frame = frame.frame_number
 
+    coil_frame, calibration = state.coil_frame, state.calibration
+    predicted = facts.coil_marker_predicted
+    if (
+        predicted is not None
+        and frame is not None
+        and frame.frame_number > coil_frame
+        and speed <= CONSISTENCY_MAX_SPEED_MPS
+    ):
+        coil = frame.tools.get(facts.coil_tool)
+        if coil is not None and coil.status is ToolStatus.OK and coil.visible:
+            calibration = check_calibration_consistency(predicted, coil.T_cam_tool, limits)
+            coil_frame = frame.frame_number
+    groups.append(calibration)
+
     budget, contact_error = state.budget, state.contact_error
     if in_contact:
         budget_step = update_force_budget(
@@ -200,7 +232,15 @@ def supervise(
         groups += [budget_step.violations, error_step.violations]
 
     new_state = SupervisorState(
-        budget, tracking.state, contact_error, history, head_frame, speed, force
+        budget,
+        tracking.state,
+        contact_error,
+        history,
+        head_frame,
+        speed,
+        force,
+        coil_frame,
+        calibration,
     )
     return new_state, combine(*groups)
 

@@ -576,7 +576,8 @@ class Worker:
                 flags |= _HOLD
         if state is not None and state.phase is ctl.Phase.CONTACT:
             flags |= _IN_CONTACT
-            if not state.operator_hold:
+            held = step is not None and step.verdict.reaction >= Reaction.HOLD
+            if not (state.operator_hold or held):
                 flags |= _COMPENSATION_ON
         if state is not None and state.operator_hold:
             flags |= _HOLD

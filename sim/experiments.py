@@ -264,12 +264,25 @@ def _landmarks(named: dict[str, Vec3], scalp: FloatArray | None = None) -> Landm
 
 
 def _setup(
-    T_base_cam: Transform, model: navigation.HeadModel, target: navigation.Target
+    T_base_cam: Transform,
+    model: navigation.HeadModel,
+    target: navigation.Target,
+    T_tool_marker: Transform,
 ) -> ctl.Setup:
     sphere = navigation.keep_out_sphere(model)
     return ctl.Setup(
-        T_base_cam, navigation.target_pose(target, model), sphere.centre, sphere.radius, model.up
+        T_base_cam,
+        navigation.target_pose(target, model),
+        sphere.centre,
+        sphere.radius,
+        model.up,
+        T_tool_marker=T_tool_marker,
     )
+
+
+def _tool_marker(twin: Twin, T_flange_marker: Transform) -> Transform:
+    """The coil marker in the tool (TCP) frame from a flange-frame one (4, 4)."""
+    return frames.invert(twin.params.scene.coil.T_flange_tool) @ T_flange_marker
 
 
 def ground_truth_setup(twin: Twin, target_name: str = "F3") -> ctl.Setup:
@@ -277,11 +290,13 @@ def ground_truth_setup(twin: Twin, target_name: str = "F3") -> ctl.Setup:
 
     Calibration and registration are skipped (they are tested on their own): the target is
     the 10-20 position ``target_name`` on an ellipsoid fitted to the exact NAS, LPA, RPA,
-    forehead, inion and vertex, and the keep-out sphere is the one of that head model.
+    forehead, inion and vertex, the keep-out sphere is the one of that head model, and the
+    coil marker's true mounting feeds the calibration-consistency check.
     """
     landmarks = _truth_landmarks(twin)
     model = navigation.head_model(landmarks, "ellipsoid")
-    return _setup(twin.T_base_cam, model, navigation.ten_twenty_target(model, target_name))
+    target = navigation.ten_twenty_target(model, target_name)
+    return _setup(twin.T_base_cam, model, target, _tool_marker(twin, twin.params.T_flange_marker))
 
 
 def _calibrate(twin: Twin, count: int, rng: np.random.Generator) -> cal.MultiPoseCalibration:
@@ -347,7 +362,8 @@ def prepare(config: ExperimentConfig) -> Prepared:
     true_target = config.target.compute(truth_model, truth_landmarks)
     report: dict[str, Any] = {"pipeline": config.pipeline}
     if config.pipeline == "ground_truth":
-        setup = _setup(twin.T_base_cam, truth_model, true_target)
+        truth = _tool_marker(twin, twin.params.T_flange_marker)
+        setup = _setup(twin.T_base_cam, truth_model, true_target, truth)
         return Prepared(setup, truth_landmarks, report)
 
     calibration = _calibrate(twin, config.calibration_poses, rng)
@@ -357,7 +373,9 @@ def prepare(config: ExperimentConfig) -> Prepared:
     landmarks = _digitize(twin, config.scalp_points, rng)
     model = navigation.head_model(landmarks, "ellipsoid")
     target = config.target.compute(model, landmarks)
-    setup = _setup(calibration.T_base_cam, model, target)
+    setup = _setup(
+        calibration.T_base_cam, model, target, _tool_marker(twin, calibration.T_flange_marker)
+    )
     # Errors against the truth, where the target sits (the head).
     T_base_marker = twin.T_base_head() @ twin.params.T_head_marker
     x_true = frames.transform_point(T_base_marker, true_target.point)

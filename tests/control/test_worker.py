@@ -302,3 +302,32 @@ def _alive(pid: int) -> bool:
 def _now(link: WorkerLink) -> float:
     row = link.latest_telemetry()
     return 0.0 if row is None else float(row["t_s"][0])
+
+
+@pytest.mark.parametrize("seconds", [0.2, 3.0])
+def test_coil_marker_occlusion_pauses_only_the_consistency_check(seconds):
+    """The coil's pose comes from the robot; its marker only serves the calibration check,
+    which waits for the marker to come back: force control goes on."""
+    faults = TwinFaults(occlusions={"coil": ((3.0, 3.0 + seconds),)})
+    with _link(faults) as link:
+        _in_contact(link)
+        time.sleep(max(0.0, 3.5 + seconds - _now(link)))
+        assert link.session["state"] == "in_contact", _events_text(link)
+        rows = _rows(link)
+        during = rows[(rows["t_s"] > 3.05) & (rows["t_s"] < 2.95 + seconds)]
+        assert len(during) > 0 and not np.any(during["flags"] & Flag.COIL_VISIBLE)
+        assert np.all(during["flags"] & Flag.COMPENSATION_ON)
+
+
+def test_a_coil_marker_that_slipped_holds_the_coil_with_a_calibration_alarm():
+    faults = TwinFaults(marker_shift=MarkerShift(at_s=3.5, tool="coil", offset=(0.0, 0.003, 0.0)))
+    with _link(faults) as link:
+        _in_contact(link)
+        trip = link.wait_for(ipc.EventKind.SAFETY, 3.0, text="calibration")
+        assert trip is not None, _events_text(link)
+        assert trip.data["violation"] == "calibration_inconsistent"
+        time.sleep(0.2)
+        rows = _rows(link)
+        assert rows["flags"][-1] & Flag.HOLD
+        assert not rows["flags"][-1] & Flag.COMPENSATION_ON  # the head is not followed
+        assert link.session["state"] == "in_contact"  # held on the head, not pulled off
