@@ -194,6 +194,12 @@ class TelemetryRing:
         row: np.void = self._rows[seq % self._capacity]
         return row
 
+    def write(self, seq: int, values: tuple[object, ...]) -> None:
+        """Fill row ``seq`` with ``values`` (in :data:`TELEMETRY_DTYPE`'s field order, ``seq``
+        first) and publish it."""
+        self._rows[seq % self._capacity] = values
+        self._header[0] = seq + 1
+
     def publish(self, seq: int) -> None:
         """Make rows up to ``seq`` visible to readers (after the slot was filled)."""
         self._header[0] = seq + 1

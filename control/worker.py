@@ -88,6 +88,7 @@ _HOLD, _IN_CONTACT = Flag.HOLD.value, Flag.IN_CONTACT.value
 _COMPENSATION_ON, _ROBOT_CAN_MOVE = Flag.COMPENSATION_ON.value, Flag.ROBOT_CAN_MOVE.value
 _SERVER_ALIVE = Flag.SERVER_ALIVE.value
 _NO_MARKER = (np.full(7, math.nan), False)
+_NAN6 = np.full(6, math.nan)
 
 ORPHAN_AFTER_S = 10.0
 """[s] a server heartbeat this old means the server process is gone: the worker, having
@@ -525,49 +526,41 @@ class Worker:
         step: ctl.Step | None,
         sent_at: float,
     ) -> None:
+        """Write this cycle's telemetry row (one tuple assignment: field by field costs
+        ~0.35 µs each) and publish it."""
         seq = self.cycles
-        row = self.ring.slot(seq)
         frame = self.tracker.latest_frame()
         state = self._state
-        row["seq"], row["t_s"], row["cycle"] = seq, t, seq
-        row["session_state"] = _STATE_CODE[self.session.state]
-        row["phase"] = _PHASE_CODE[None if state is None else state.phase]
         try:
-            row["tcp_pose"] = self.robot.tcp_pose()
-            row["wrench_meas"] = self.robot.tcp_force()
+            tcp_pose, wrench_meas = self.robot.tcp_pose(), self.robot.tcp_force()
         except CoilPilotError:
-            row["tcp_pose"] = row["wrench_meas"] = math.nan
+            tcp_pose = wrench_meas = _NAN6
         frame_number = -1 if frame is None else frame.frame_number
-        row["tracker_frame"] = frame_number
         new_frame = frame_number > self._last_frame
         if new_frame:  # the markers change at the tracker's rate, not the loop's
             self._last_frame = frame_number
             self._fresh_until = t + 0.05  # 3 frames at 60 Hz
             self._coil = _marker(frame, self.config.coil_tool)
             self._head = _marker(frame, self.config.head_tool)
-        row["coil_marker"], coil_ok = self._coil
-        row["head_marker"], head_ok = self._head
+        (coil, coil_ok), (head, head_ok) = self._coil, self._head
         flags = _FRESH if t <= self._fresh_until else 0
         flags |= _COIL_VISIBLE if coil_ok else 0
         flags |= _HEAD_VISIBLE if head_ok else 0
-        row["target_pose"] = math.nan if state is None else matrix_to_ur_pose(state.T_base_target)
-        row["wrench_cmd"] = math.nan
-        for name in ("e_m", "e_n_m", "e_p_m", "theta_rad", "force_cmd_n", "force_meas_n"):
-            row[name] = math.nan
-        row["tau_over_fc_m"] = math.nan
+        target = _NAN6 if state is None else matrix_to_ur_pose(state.T_base_target)
+        wrench_cmd = _NAN6
+        nan = math.nan
+        e = e_n = e_p = theta = force_cmd = force_meas = ratio = nan
         if step is not None:
             for command in step.commands:
                 if isinstance(command, ForceMode):
-                    row["wrench_cmd"] = command.command.wrench
+                    wrench_cmd = command.command.wrench
                     flags |= _FORCE_MODE
             metrics = step.metrics
             if metrics is not None:
-                row["e_m"], row["e_n_m"], row["e_p_m"] = metrics.e, metrics.e_n, metrics.e_p
-                row["theta_rad"] = metrics.theta
-                row["force_cmd_n"] = metrics.commanded_force
-                row["force_meas_n"] = metrics.contact_force
+                e, e_n, e_p, theta = metrics.e, metrics.e_n, metrics.e_p, metrics.theta
+                force_cmd, force_meas = metrics.commanded_force, metrics.contact_force
                 if metrics.torque_force_ratio is not None:
-                    row["tau_over_fc_m"] = metrics.torque_force_ratio
+                    ratio = metrics.torque_force_ratio
             if step.state.blocked:
                 flags |= _BLOCKING
             if not step.verdict.safe:
@@ -585,17 +578,39 @@ class Worker:
             flags |= _ROBOT_CAN_MOVE
         if not self._server_lost:
             flags |= _SERVER_ALIVE
-        row["flags"] = flags
-        row["cycle_s"] = cycle_s
-        row["late_s"] = late_s
-        done = time.perf_counter()
-        row["compute_s"] = done - wall
-        latency = math.nan
+        latency = nan
         if new_frame and frame is not None and step is not None and step.commands:
             # Both on the robot's clock: the twin's frames arrive on its simulated clock.
             latency = t + (sent_at - wall) - frame.t_received_ns * 1e-9
-        row["tracker_to_command_s"] = latency
-        self.ring.publish(seq)
+        self.ring.write(
+            seq,
+            (
+                seq,
+                t,
+                seq,
+                _STATE_CODE[self.session.state],
+                _PHASE_CODE[None if state is None else state.phase],
+                flags,
+                tcp_pose,
+                coil,
+                head,
+                target,
+                wrench_cmd,
+                wrench_meas,
+                e,
+                e_n,
+                e_p,
+                theta,
+                force_cmd,
+                force_meas,
+                ratio,
+                cycle_s,
+                time.perf_counter() - wall,  # compute_s: everything of this cycle so far
+                late_s,
+                frame_number,
+                latency,
+            ),
+        )
 
     def robot_can_move(self) -> bool:
         """The robot's last status allowed motion (connected, program running, no stop)."""

@@ -1,7 +1,7 @@
 """The robot as the controller sees it: the subset of ur_rtde that CoilPilot uses.
 
 One :class:`Robot` Protocol, satisfied by the digital twin (``sim/``) and by the real UR5e
-backend on ur_rtde 1.6.5 (``control/robot/ur.py``, a later issue). Method names are ur_rtde's
+backend on ur_rtde 1.6.5 (``control/robot/ur.py``). Method names are ur_rtde's
 in snake case, with the same arguments, units and semantics, so that the twin behaves like the
 hardware where the controller can see it:
 

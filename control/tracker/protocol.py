@@ -1,7 +1,7 @@
 """The optical tracker as the controller sees it: frames of tool poses, timed by frame number.
 
 One :class:`Tracker` Protocol, satisfied by the twin's Polaris emulation (``sim/polaris.py``)
-and by the OpenIGTLink and NDI backends (later issues). Facts it encodes (SAFETY.md,
+and by the OpenIGTLink and NDI backends (``control/tracker/``). Facts it encodes (SAFETY.md,
 NAVIGATION.md):
 
 * frames are timed by the tracker's own **frame number** (NDI Polaris Vega: 60 Hz), not the
