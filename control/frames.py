@@ -53,12 +53,15 @@ def validate_rotation(
         matrix = as_array(rotation, (3, 3), name)
     except InvalidInput as exc:
         raise InvalidTransform(str(exc)) from None
-    deviation = float(np.max(np.abs(matrix.T @ matrix - np.eye(3))))
+    gram = matrix.T @ matrix
+    gram.flat[::4] -= 1.0  # RᵀR − I
+    deviation = float(np.abs(gram).max())
     if deviation > tol:
         raise InvalidTransform(
             f"{name} is not orthonormal: max |RᵀR − I| = {deviation:.3g} exceeds {tol:g}"
         )
-    det = float(np.linalg.det(matrix))
+    (a, b, c), (d, e, f), (g, h, i) = matrix.tolist()
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
     if abs(det - 1.0) > tol:
         raise InvalidTransform(f"{name} must have det +1 (a proper rotation), got {det:.6g}")
     return matrix
@@ -82,9 +85,9 @@ def validate_transform(
         matrix = as_array(transform, (4, 4), name)
     except InvalidInput as exc:
         raise InvalidTransform(str(exc)) from None
-    bottom = matrix[3]
-    if float(np.max(np.abs(bottom - np.array([0.0, 0.0, 0.0, 1.0])))) > tol:
-        raise InvalidTransform(f"{name} bottom row must be [0, 0, 0, 1], got {bottom.tolist()}")
+    b0, b1, b2, b3 = matrix[3].tolist()
+    if max(abs(b0), abs(b1), abs(b2), abs(b3 - 1.0)) > tol:
+        raise InvalidTransform(f"{name} bottom row must be [0, 0, 0, 1], got {[b0, b1, b2, b3]}")
     validate_rotation(matrix[:3, :3], f"{name} rotation block", tol)
     matrix[3] = (0.0, 0.0, 0.0, 1.0)
     return matrix

@@ -197,23 +197,27 @@ class WristFTSensor:
             self._next_noise = 0
         noise = self._noise[self._next_noise]
         self._next_noise += 1
-        w = R_base_sensor.T @ self._weight_base  # configured payload weight, sensor axes
+        wx, wy, wz = (R_base_sensor.T @ self._weight_base).tolist()  # payload weight, sensor
         cx, cy, cz = self._com
         s = self._sensor
         s[:3] = force_raw
-        s[:3] += w
-        s[3] = torque_raw[0] + cy * w[2] - cz * w[1]
-        s[4] = torque_raw[1] + cz * w[0] - cx * w[2]
-        s[5] = torque_raw[2] + cx * w[1] - cy * w[0]
+        s[3:] = torque_raw
+        # Steps 1-2: payload compensation f += w, τ += c × w; bias, drift and noise.
+        s += (wx, wy, wz, cy * wz - cz * wy, cz * wx - cx * wz, cx * wy - cy * wx)
         s += self._bias
         s += self._drift * (t_s - self._t0)
         s += noise
-        s -= self._offset
-        fx, fy, fz = float(s[0]), float(s[1]), float(s[2])
+        s -= self._offset  # step 3
+        fx, fy, fz, tx, ty, tz = s.tolist()
         rx, ry, rz = self._lever
-        torque_tcp = np.array(
-            [s[3] - (ry * fz - rz * fy), s[4] - (rz * fx - rx * fz), s[5] - (rx * fy - ry * fx)]
-        )
-        self._base[:3] = R_base_sensor @ s[:3]
-        self._base[3:] = R_base_sensor @ torque_tcp
+        # Steps 4-5: torque about the TCP, τ − r × f, then both rows into base axes.
+        self._base[:] = (
+            np.array(
+                (
+                    (fx, fy, fz),
+                    (tx - (ry * fz - rz * fy), ty - (rz * fx - rx * fz), tz - (rx * fy - ry * fx)),
+                )
+            )
+            @ R_base_sensor.T
+        ).ravel()
         return self._base

@@ -141,6 +141,9 @@ class _Move:
     t0_s: float
 
 
+_ZERO3 = np.zeros(3)
+_ZERO3.setflags(write=False)
+
 _SPIN_S = 0.0012
 """[s] the end of each paced period is spun, not slept. Linux sleeps overshoot by 50-100 µs
 (more on a busy VM), and a core that slept through most of the period runs the next cycle
@@ -832,20 +835,26 @@ class TwinRobot:
         np.maximum(v, state.negative_limits, out=v)
         if state.held:
             tcp = self._h.tcp_site
-            R_tcp = self._d.site_xmat[tcp].reshape(3, 3)
-            deviation = np.empty(6)
-            deviation[:3] = R.T @ (self._d.site_xpos[tcp] - state.p_hold)
-            deviation[3:] = R.T @ frames.matrix_to_rotvec(R_tcp @ state.R_hold.T)
+            held = state.held
+            # Only the deviations of held axes are computed (TMS holds rotation about z only).
+            linear = R.T @ (self._d.site_xpos[tcp] - state.p_hold) if held[0] < 3 else _ZERO3
+            angular = (
+                R.T @ frames.matrix_to_rotvec(self._d.site_xmat[tcp].reshape(3, 3) @ state.R_hold.T)
+                if held[-1] >= 3
+                else _ZERO3
+            )
             hold_rate = 1.0 / self._params.hold_time_constant_s
-            for axis in state.held:
-                if abs(deviation[axis]) > state.limits[axis]:
+            for axis in held:
+                deviation = float(linear[axis] if axis < 3 else angular[axis - 3])
+                limit = float(state.limits[axis])
+                if abs(deviation) > limit:
                     self._stop_program(
-                        f"protective stop: force-mode deviation {deviation[axis]:.4g} on task "
-                        f"axis {axis} exceeds the limit {state.limits[axis]:.4g}",
+                        f"protective stop: force-mode deviation {deviation:.4g} on task "
+                        f"axis {axis} exceeds the limit {limit:.4g}",
                         protective=True,
                     )
                     return
-                v[axis] = -hold_rate * deviation[axis]
+                v[axis] = -hold_rate * deviation
         self._twist[:] = (v.reshape(2, 3) @ R.T).ravel()  # R v, linear and angular
 
     def _solve_ik(self) -> None:
