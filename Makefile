@@ -48,6 +48,7 @@ bench: $(VENV)/.installed-dev
 	$(BIN)/python -m bench.calibration
 	$(BIN)/python -m bench.control_step
 	$(BIN)/python -m bench.twin
+	$(BIN)/python -m bench.loop
 
 clean:
 	rm -rf $(VENV) .mypy_cache .ruff_cache .pytest_cache .hypothesis

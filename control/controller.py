@@ -68,6 +68,7 @@ from control.safety import (
     MotionPhase,
     Reaction,
     SafetyLimits,
+    Workspace,
 )
 from control.safety import SafetyVerdict as Verdict
 from control.segments import MotionPlan
@@ -163,6 +164,9 @@ class ControllerParams:
         stop_deceleration: [m/s²] ``stopL`` deceleration on a stop.
         retract_distance_m: retract along −(coil axis) [m] (SAFETY.md req 1: ≥ 15 mm).
         retract_speed_mps: retract speed [m/s] (req 1: ≤ 50 mm/s; 80 % of it).
+        workspace: the installation's workspace (box and reach, base frame), checked every
+            cycle in every phase (STOP_REPLAN outside), or None: unchecked. It has no default
+            because it depends on the installation; a console driving a real robot sets it.
     """
 
     approach: ApproachLimits = field(default_factory=ApproachLimits)
@@ -176,6 +180,7 @@ class ControllerParams:
     stop_deceleration: float = 0.5
     retract_distance_m: float = 0.015
     retract_speed_mps: float = 0.04
+    workspace: Workspace | None = None
 
     def __post_init__(self) -> None:
         for name in (
@@ -458,6 +463,7 @@ def _step(
         if setup.T_tool_marker is None
         else setup.T_cam_base @ T @ setup.T_tool_marker,
         coil_tool=setup.coil_tool,
+        workspace=params.workspace,
     )
     supervisor, verdict = supervise(
         state.supervisor, facts, measurement.frame, setup.head_tool, params.safety

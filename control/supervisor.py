@@ -15,9 +15,12 @@ and keeps the checks' small states together; the thresholds and messages are
 * in contact: the force budgets (contact force above 25 N, command above 20 N, per target)
   and the contact-error timer.
 
-Not here (later issues, documented in docs/safety.md): calibration consistency at run time,
-the operator heartbeat and the control lock (the worker's and the server's), workspace limits
-(installation-specific), and the arm's links against the sphere.
+* on every new coil-marker frame while the TCP moves at most ``CONSISTENCY_MAX_SPEED_MPS``,
+  with a hand-eye result in the setup: the calibration consistency (SAFETY.md req 6);
+* with an installation workspace in the controller's parameters: the TCP inside it.
+
+Not here: the server's heartbeat (control.worker checks it), the operator's heartbeat and the
+control lock (the server's, docs/safety.md), and the arm's links against the sphere.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from control.safety import (
     TrackingState,
     Violation,
     ViolationKind,
+    Workspace,
     check_calibration_consistency,
     check_force_abort,
     check_head_motion,
@@ -44,6 +48,7 @@ from control.safety import (
     check_loop_overrun,
     check_marker,
     check_speed_zone,
+    check_workspace,
     combine,
     low_pass,
     sphere_surface_distance,
@@ -133,6 +138,7 @@ class CycleFacts:
         coil_marker_predicted: (4, 4) ``T_cam_marker`` of the coil marker predicted from the
             calibration and this cycle's TCP pose, or None (no hand-eye result in the setup).
         coil_tool: the coil marker's tracker tool name.
+        workspace: the installation's workspace, or None (not checked).
     """
 
     t_s: float
@@ -150,6 +156,7 @@ class CycleFacts:
     target_point: Vec3 | None
     coil_marker_predicted: Transform | None = None
     coil_tool: str = "coil"
+    workspace: Workspace | None = None
 
 
 def supervise(
@@ -173,6 +180,7 @@ def supervise(
             limits,
         ),
         check_keep_out(facts.motion, facts.tcp, facts.sphere_centre, facts.sphere_radius, limits),
+        () if facts.workspace is None else check_workspace(facts.workspace, facts.tcp),
     ]
 
     markers_valid = False

@@ -106,3 +106,19 @@ def test_without_a_hand_eye_result_nothing_is_checked():
         _state(), _facts(predicted=None), _frame(5, _measured(0.01)), "head", HARD_CAPS
     )
     assert not _calibration(verdict)
+
+
+def test_an_installation_workspace_is_checked_every_cycle():
+    from dataclasses import replace
+
+    from control.safety import Workspace
+
+    inside = Workspace(np.array([0.0, -0.5, 0.0]), np.array([0.8, 0.5, 0.8]), 0.85)
+    outside = Workspace(np.array([0.0, -0.5, 0.0]), np.array([0.3, 0.5, 0.8]), 0.85)
+    frame = _frame(5, _measured())
+    _, ok = sup.supervise(_state(), replace(_facts(), workspace=inside), frame, "head", HARD_CAPS)
+    assert not [v for v in ok.violations if v.kind is ViolationKind.WORKSPACE]
+    _, bad = sup.supervise(_state(), replace(_facts(), workspace=outside), frame, "head", HARD_CAPS)
+    found = [v for v in bad.violations if v.kind is ViolationKind.WORKSPACE]
+    assert found and found[0].reaction is Reaction.STOP_REPLAN
+    assert "outside the workspace box" in found[0].message
