@@ -355,7 +355,9 @@ def plan_approach(
         )
     u_i = (x_i - x_o) / rho_i
     u_f = (x_f - x_o) / rho_f
-    x_si = x_o + radius * u_i
+    # A coil already on the sphere enters it where it is (projecting it would move the plan's
+    # start off the initial pose by rounding).
+    x_si = x_i.copy() if abs(rho_i - radius) <= 1e-12 else x_o + radius * u_i
     x_sf = x_o + radius * u_f
 
     # The smallest turn of the tool +z onto x_o − x_i (keeps the coil's roll).
