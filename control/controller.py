@@ -428,8 +428,9 @@ def _step(
     if state.operator_hold and state.phase is Phase.CONTACT:
         T_cam_marker = None  # paused: the coil stays on the last target, not the head
     if T_cam_marker is not None:
+        # target_in_base (the head-motion compensation), sharing its first product.
         T_base_marker = setup.T_base_cam @ T_cam_marker
-        T_base_target = target_in_base(setup.T_base_cam, T_cam_marker, setup.T_marker_target)
+        T_base_target = T_base_marker @ setup.T_marker_target
     else:  # keep the last good target; the supervisor says why the marker is not used
         T_base_target = state.T_base_target
         T_base_marker = T_base_target @ setup.T_target_marker
