@@ -6,6 +6,7 @@ Subcommands:
     experiment  ``paper``: the paper's E1-E5 on the twin (sim.paper) into a directory
                 (results.json, report.md, plots); ``run SCENARIO.toml``: one run from a
                 scenario file (docs/scenarios.md) into a directory (metrics.json, plots).
+    serve       the console server (FastAPI, the controller worker; server.app).
     bench       ``twin``: the twin's speed with the controller in the loop; ``loop``: the
                 controller worker's 500 Hz timing on the twin; both as JSON.
 """
@@ -72,6 +73,22 @@ def _parser() -> argparse.ArgumentParser:
     )
     one.add_argument("scenario", type=Path, help="scenario TOML file")
     one.add_argument("--out", type=Path, required=True, help="output directory")
+
+    serve = commands.add_parser(
+        "serve",
+        help="start the console (FastAPI + the controller worker)",
+        description="Start the console server. With no options it runs on the twin, keeps "
+        "an SQLite database in the data directory and listens on 127.0.0.1:8000. Every "
+        "option can also come from the environment (COILPILOT_HOST, COILPILOT_PORT, ...).",
+    )
+    serve.add_argument("--host", default=None, help="listen address (default 127.0.0.1)")
+    serve.add_argument("--port", type=int, default=None, help="listen port (default 8000)")
+    serve.add_argument("--data-dir", type=Path, default=None, help="data directory")
+    serve.add_argument("--database-url", default=None, help="SQLAlchemy URL (default SQLite)")
+    serve.add_argument("--robot", default=None, help="twin (default) or ur:HOST")
+    serve.add_argument(
+        "--tracker", default=None, help="twin (default), openigtlink:HOST:PORT or ndi:HOST"
+    )
 
     bench = commands.add_parser("bench", help="benchmarks (JSON figures)")
     target = bench.add_subparsers(dest="bench", required=True, metavar="WHAT")
@@ -175,6 +192,38 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _serve(args: argparse.Namespace) -> int:
+    import uvicorn  # noqa: PLC0415 (only the server needs it)
+
+    from server.app import create_app  # noqa: PLC0415
+    from server.settings import load_settings  # noqa: PLC0415
+
+    try:
+        settings = load_settings(
+            host=args.host,
+            port=args.port,
+            data_dir=args.data_dir,
+            database_url=args.database_url,
+            robot=args.robot,
+            tracker=args.tracker,
+        )
+    except CoilPilotError as exc:
+        return _fail("serve", exc)
+    print(
+        f"CoilPilot on http://{settings.host}:{settings.port}/ (robot {settings.robot}, "
+        f"tracker {settings.tracker}, data {settings.resolved_data_dir}); Ctrl-C stops it",
+        flush=True,
+    )
+    config = uvicorn.Config(
+        create_app(settings), host=settings.host, port=settings.port, log_level="info"
+    )
+    try:
+        uvicorn.Server(config).run()
+    except KeyboardInterrupt:  # uvicorn re-raises Ctrl-C after a clean shutdown
+        pass
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``coilpilot`` console script; returns the process exit code."""
     args = _parser().parse_args(argv)
@@ -190,6 +239,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _experiment(args)
     if args.command == "bench":
         return _bench(args)
+    if args.command == "serve":
+        return _serve(args)
     return 2
 
 

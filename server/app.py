@@ -1,0 +1,113 @@
+"""The FastAPI application: its lifespan starts the controller worker and stops it.
+
+:func:`create_app` builds the app from one :class:`~server.settings.Settings`. The lifespan
+creates the data directory, starts the worker (``control.link.WorkerLink`` with the backends
+the settings name) and, on shutdown, stops it (the robot made safe by the worker). Routes are
+thin and reach the robot only through the link (``app.state.link``).
+
+Built so far (issue 5 in progress): ``GET /api/v1/health`` (no authentication: worker alive,
+telemetry age, database reachable). The database, authentication, the session API, the live
+stream and viser come next (docs/architecture.md).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+
+from control.errors import CoilPilotError, InvalidInput
+from control.link import LinkConfig, WorkerLink
+from server import backends
+from server.settings import Settings
+
+_log = logging.getLogger("uvicorn.error")  # the server's lifecycle lines go with uvicorn's
+
+API = "/api/v1"
+
+
+def _backend_spec(settings: Settings) -> backends.BackendSpec:
+    return backends.BackendSpec(
+        robot=backends.parse_robot(settings.robot),
+        tracker=backends.parse_tracker(settings.tracker),
+    )
+
+
+def create_app(settings: Settings) -> FastAPI:
+    """The console's FastAPI app for ``settings`` (module docstring)."""
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        settings.resolved_data_dir.mkdir(parents=True, exist_ok=True)
+        link = WorkerLink(
+            backends.factory(_backend_spec(settings)),
+            LinkConfig(ready_timeout_s=settings.worker_ready_timeout_s),
+        )
+        ready = link.start()
+        _log.info("%s", ready.message)
+        app.state.link = link
+        app.state.started_monotonic = time.monotonic()
+        try:
+            yield
+        finally:
+            code = link.stop()
+            link.close()
+            _log.info("controller worker stopped (exit code %s)", code)
+
+    app = FastAPI(
+        title="CoilPilot",
+        version="0.1",
+        summary="Operator console for robotized TMS",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+
+    @app.exception_handler(CoilPilotError)
+    async def _coilpilot_error(request: Request, exc: CoilPilotError) -> JSONResponse:
+        status = 400 if isinstance(exc, InvalidInput) else 409
+        return JSONResponse({"detail": str(exc)}, status_code=status)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+        problems = [
+            {"field": ".".join(str(p) for p in error["loc"]), "message": error["msg"]}
+            for error in exc.errors()
+        ]
+        return JSONResponse({"detail": "invalid request", "problems": problems}, status_code=422)
+
+    @app.get(f"{API}/health", tags=["health"])
+    def health(request: Request) -> dict[str, Any]:
+        """Whether the console can move the robot: worker alive and beating, telemetry fresh.
+
+        No authentication (for load balancers and the login page). ``status`` is ``ok`` only
+        when the worker is alive and its newest telemetry row is under 0.5 s old.
+        """
+        link: WorkerLink = request.app.state.link
+        worker = link.health()
+        row = link.latest_telemetry()
+        age = None
+        if row is not None and worker.heartbeat_age_s != float("inf"):
+            age = round(worker.heartbeat_age_s, 4)
+        ok = worker.alive and age is not None and age < 0.5
+        return {
+            "status": "ok" if ok else "degraded",
+            "worker": {
+                "alive": worker.alive,
+                "ready": worker.ready,
+                "pid": worker.pid,
+                "reason": worker.reason,
+                "heartbeat_age_s": age,
+            },
+            "session": link.session,
+            "robot": settings.robot,
+            "tracker": settings.tracker,
+            "uptime_s": round(time.monotonic() - request.app.state.started_monotonic, 1),
+        }
+
+    return app
