@@ -5,13 +5,18 @@ creates the data directory, starts the worker (``control.link.WorkerLink`` with 
 the settings name) and, on shutdown, stops it (the robot made safe by the worker). Routes are
 thin and reach the robot only through the link (``app.state.link``).
 
-Built so far (issue 5 in progress): ``GET /api/v1/health`` (no authentication: worker alive,
-telemetry age, database reachable). The database, authentication, the session API, the live
-stream and viser come next (docs/architecture.md).
+The lifespan also starts the live broadcaster (server.live) and the 3D view (server.scene,
+viser on 127.0.0.1, moved at 30 Hz), and stops everything in reverse order.
+
+Built so far (issue 5 in progress): ``GET /api/v1/health`` (no authentication: worker alive
+and telemetry age). The database, authentication, the session API and the authenticated
+live websocket and 3D-view proxy come next (docs/architecture.md).
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import logging
 import time
 from collections.abc import AsyncIterator
@@ -25,6 +30,8 @@ from fastapi.responses import JSONResponse
 from control.errors import CoilPilotError, InvalidInput
 from control.link import LinkConfig, WorkerLink
 from server import backends
+from server.live import LiveBroadcaster
+from server.scene import Scene3D
 from server.settings import Settings
 
 _log = logging.getLogger("uvicorn.error")  # the server's lifecycle lines go with uvicorn's
@@ -37,6 +44,23 @@ def _backend_spec(settings: Settings) -> backends.BackendSpec:
         robot=backends.parse_robot(settings.robot),
         tracker=backends.parse_tracker(settings.tracker),
     )
+
+
+SCENE_RATE_HZ = 30.0
+"""The 3D view moves at most this often (viser coalesces at 60 Hz anyway)."""
+
+
+async def _move_scene(link: WorkerLink, scene: Scene3D) -> None:
+    last = -1
+    while True:
+        row = link.latest_telemetry()
+        if row is not None and int(row["seq"][0]) != last:
+            last = int(row["seq"][0])
+            try:
+                scene.update(row[0])
+            except Exception:  # the view must never take the server down
+                _log.exception("3D view update failed")
+        await asyncio.sleep(1.0 / SCENE_RATE_HZ)
 
 
 def create_app(settings: Settings) -> FastAPI:
@@ -53,9 +77,22 @@ def create_app(settings: Settings) -> FastAPI:
         _log.info("%s", ready.message)
         app.state.link = link
         app.state.started_monotonic = time.monotonic()
+        live = LiveBroadcaster(link, settings.live_rate_hz)
+        live.start()
+        app.state.live = live
+        scene = Scene3D(settings.viser_port)
+        app.state.scene = scene
+        _log.info("3D view on http://127.0.0.1:%d (loopback only)", scene.port)
+        scene_task = asyncio.get_running_loop().create_task(_move_scene(link, scene))
         try:
             yield
         finally:
+            # Reverse order of start: the view, the stream, then the worker (robot made safe).
+            scene_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await scene_task
+            scene.close()
+            await live.stop()
             code = link.stop()
             link.close()
             _log.info("controller worker stopped (exit code %s)", code)

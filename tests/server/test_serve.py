@@ -26,7 +26,11 @@ def _free_port() -> int:
 
 def test_serve_starts_the_worker_reports_health_and_stops_it(tmp_path: Path):
     port = _free_port()
-    env = {**os.environ, "COILPILOT_WORKER_READY_TIMEOUT_S": "60"}
+    env = {
+        **os.environ,
+        "COILPILOT_WORKER_READY_TIMEOUT_S": "60",
+        "COILPILOT_VISER_PORT": str(_free_port()),
+    }
     process = subprocess.Popen(
         [
             sys.executable,
