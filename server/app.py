@@ -23,13 +23,22 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect, status
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from pydantic import BaseModel, Field
 
 from control.errors import CoilPilotError, InvalidInput
 from control.link import LinkConfig, WorkerLink
 from server import backends
+from server.auth import (
+    LOGIN_TOKEN_LIFETIME,
+    CurrentPrincipal,
+    ensure_admin,
+    login,
+    principal_for,
+)
+from server.db.engine import make_engine, migrate
 from server.live import LiveBroadcaster
 from server.scene import Scene3D
 from server.settings import Settings
@@ -63,12 +72,32 @@ async def _move_scene(link: WorkerLink, scene: Scene3D) -> None:
         await asyncio.sleep(1.0 / SCENE_RATE_HZ)
 
 
+class LoginRequest(BaseModel):
+    """A user name and password."""
+
+    name: str = Field(min_length=1, max_length=64, examples=["operator1"])
+    password: str = Field(min_length=1, max_length=1024)
+
+
 def create_app(settings: Settings) -> FastAPI:
     """The console's FastAPI app for ``settings`` (module docstring)."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         settings.resolved_data_dir.mkdir(parents=True, exist_ok=True)
+        url = settings.resolved_database_url
+        migrate(url)
+        engine = make_engine(url)
+        app.state.engine = engine
+        given = settings.admin_password.get_secret_value() if settings.admin_password else None
+        generated = ensure_admin(engine, given)
+        if generated is not None:
+            _log.warning(
+                "first start: created user 'admin' with password %s (shown once: log in at "
+                "POST %s/auth/login and change it)",
+                generated,
+                API,
+            )
         link = WorkerLink(
             backends.factory(_backend_spec(settings)),
             LinkConfig(ready_timeout_s=settings.worker_ready_timeout_s),
@@ -96,6 +125,7 @@ def create_app(settings: Settings) -> FastAPI:
             code = link.stop()
             link.close()
             _log.info("controller worker stopped (exit code %s)", code)
+            engine.dispose()
 
     app = FastAPI(
         title="CoilPilot",
@@ -117,6 +147,51 @@ def create_app(settings: Settings) -> FastAPI:
             for error in exc.errors()
         ]
         return JSONResponse({"detail": "invalid request", "problems": problems}, status_code=422)
+
+    @app.post(f"{API}/auth/login", tags=["auth"])
+    def post_login(credentials: LoginRequest, request: Request) -> dict[str, Any]:
+        """A bearer token for a user name and password (valid 12 h)."""
+        try:
+            token, user = login(request.app.state.engine, credentials.name, credentials.password)
+        except InvalidInput as exc:
+            raise HTTPException(status.HTTP_401_UNAUTHORIZED, str(exc)) from None
+        return {
+            "token": token,
+            "token_type": "bearer",
+            "expires_in_s": int(LOGIN_TOKEN_LIFETIME.total_seconds()),
+            "user": {"name": user.name, "role": user.role},
+        }
+
+    @app.get(f"{API}/auth/me", tags=["auth"])
+    def get_me(principal: CurrentPrincipal) -> dict[str, Any]:
+        """Who the token belongs to."""
+        return {"id": principal.user_id, "name": principal.name, "role": principal.role.value}
+
+    @app.websocket("/ws/live")
+    async def live_stream(websocket: WebSocket, token: str = "") -> None:
+        """Live telemetry and events (server.live), after authentication.
+
+        Browsers cannot set headers on a websocket, so the bearer token comes as the ``token``
+        query parameter (served over TLS by the reverse proxy). A bad token closes the
+        connection with code 1008 before it is accepted.
+        """
+        engine = websocket.app.state.engine
+        principal = principal_for(engine, token) if token else None
+        if principal is None:
+            await websocket.close(code=1008, reason="authentication required")
+            return
+        await websocket.accept()
+        live: LiveBroadcaster = websocket.app.state.live
+        client = live.subscribe()
+        try:
+            while True:
+                await client.wake.wait()
+                for message in client.take():
+                    await websocket.send_json(message)
+        except (WebSocketDisconnect, RuntimeError):
+            pass
+        finally:
+            live.unsubscribe(client)
 
     @app.get(f"{API}/health", tags=["health"])
     def health(request: Request) -> dict[str, Any]:

@@ -7,6 +7,7 @@ Subcommands:
                 (results.json, report.md, plots); ``run SCENARIO.toml``: one run from a
                 scenario file (docs/scenarios.md) into a directory (metrics.json, plots).
     serve       the console server (FastAPI, the controller worker; server.app).
+    user        ``add NAME --role ROLE``: a console user (password from stdin).
     bench       ``twin``: the twin's speed with the controller in the loop; ``loop``: the
                 controller worker's 500 Hz timing on the twin; both as JSON.
 """
@@ -90,6 +91,22 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument(
         "--tracker", default=None, help="twin (default), openigtlink:HOST:PORT or ndi:HOST"
     )
+
+    user = commands.add_parser("user", help="manage console users")
+    user_commands = user.add_subparsers(dest="user_command", required=True, metavar="ACTION")
+    add = user_commands.add_parser(
+        "add",
+        help="add a user (the password is read from stdin)",
+        description="Add a user to the console's database (COILPILOT_DATABASE_URL or the data "
+        "directory's SQLite file, migrated first). The password comes from stdin, at least 12 "
+        "characters.",
+    )
+    add.add_argument("name", help="login name (letters, digits, '-', '_')")
+    add.add_argument(
+        "--role", required=True, choices=["admin", "operator", "reviewer", "integration"]
+    )
+    add.add_argument("--data-dir", type=Path, default=None, help="data directory")
+    add.add_argument("--database-url", default=None, help="SQLAlchemy URL (default SQLite)")
 
     bench = commands.add_parser("bench", help="benchmarks (JSON figures)")
     target = bench.add_subparsers(dest="bench", required=True, metavar="WHAT")
@@ -223,6 +240,28 @@ def _serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _user(args: argparse.Namespace) -> int:
+    from server.auth import add_user  # noqa: PLC0415
+    from server.db.engine import make_engine, migrate  # noqa: PLC0415
+    from server.settings import load_settings  # noqa: PLC0415
+
+    try:
+        settings = load_settings(data_dir=args.data_dir, database_url=args.database_url)
+        password = sys.stdin.readline().rstrip("\n")
+        settings.resolved_data_dir.mkdir(parents=True, exist_ok=True)
+        url = settings.resolved_database_url
+        migrate(url)
+        engine = make_engine(url)
+        try:
+            created = add_user(engine, args.name, args.role, password)
+        finally:
+            engine.dispose()
+    except CoilPilotError as exc:
+        return _fail("user add", exc)
+    print(f"user {created.name!r} ({created.role}) added")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``coilpilot`` console script; returns the process exit code."""
     args = _parser().parse_args(argv)
@@ -240,6 +279,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _bench(args)
     if args.command == "serve":
         return _serve(args)
+    if args.command == "user":
+        return _user(args)
     return 2
 
 

@@ -48,6 +48,18 @@ def _number(value: float) -> float | None:
     return None if not math.isfinite(value) else round(float(value), 7)
 
 
+def json_safe(value: Any) -> Any:
+    """``value`` with every non-finite float replaced by None (strict JSON: browsers'
+    ``JSON.parse`` refuses NaN), recursively through dicts, lists and tuples."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {key: json_safe(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(item) for item in value]
+    return value
+
+
 def row_message(row: np.void) -> dict[str, Any]:
     """One telemetry row as a JSON-ready dict (module docstring)."""
     flags = int(row["flags"])
@@ -157,7 +169,7 @@ class LiveBroadcaster:
                     "event": event.kind.value,
                     "t_s": event.t_s,
                     "message": event.message,
-                    "data": dict(event.data),
+                    "data": json_safe(dict(event.data)),
                 }
             )
         row = self._link.latest_telemetry()

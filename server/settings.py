@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from pydantic import Field, ValidationError, field_validator
+from pydantic import Field, SecretStr, ValidationError, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from control.errors import InvalidInput
@@ -35,6 +35,8 @@ class Settings(BaseSettings):
         viser_port: the 3D view's own port, bound to 127.0.0.1 only (proxied by the server).
         live_rate_hz: telemetry rate of the live stream per client [Hz], 1-60.
         worker_ready_timeout_s: how long to wait for the controller worker to start [s].
+        admin_password: the first administrator's password (used only when the database has
+            no user; otherwise one is generated and printed once). Never logged.
     """
 
     model_config = SettingsConfigDict(env_prefix="COILPILOT_", extra="ignore")
@@ -48,6 +50,7 @@ class Settings(BaseSettings):
     viser_port: int = Field(default=8080, ge=1, le=65535)
     live_rate_hz: float = Field(default=30.0, ge=1.0, le=60.0)
     worker_ready_timeout_s: float = Field(default=60.0, gt=0.0, le=600.0)
+    admin_password: SecretStr | None = None
 
     @field_validator("robot")
     @classmethod

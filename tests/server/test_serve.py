@@ -99,3 +99,76 @@ def test_serve_with_a_bad_option_fails_with_a_message(capsys):
 
     assert cli.main(["serve", "--robot", "ur"]) == 1
     assert "COILPILOT_ROBOT" in capsys.readouterr().err
+
+
+def test_first_start_makes_an_admin_who_can_log_in_and_everything_else_needs_a_token(
+    tmp_path: Path, monkeypatch
+):
+    from fastapi.testclient import TestClient
+
+    from server.app import create_app
+
+    monkeypatch.setenv("COILPILOT_ADMIN_PASSWORD", "a long enough secret")
+    settings = load_settings(data_dir=tmp_path, viser_port=_free_port())
+    with TestClient(create_app(settings)) as client:
+        assert (tmp_path / "coilpilot.db").is_file()
+        assert client.get("/api/v1/health").status_code == 200
+        unauthorized = client.get("/api/v1/auth/me")
+        assert unauthorized.status_code == 401 and "Bearer" in unauthorized.json()["detail"]
+        wrong = client.post("/api/v1/auth/login", json={"name": "admin", "password": "nope"})
+        assert wrong.status_code == 401 and wrong.json()["detail"] == "wrong user name or password"
+        ok = client.post(
+            "/api/v1/auth/login", json={"name": "admin", "password": "a long enough secret"}
+        )
+        assert ok.status_code == 200
+        token = ok.json()["token"]
+        me = client.get("/api/v1/auth/me", headers={"Authorization": f"Bearer {token}"})
+        assert me.json() == {"id": 1, "name": "admin", "role": "admin"}
+        bad = client.get("/api/v1/auth/me", headers={"Authorization": "Bearer cp_forged"})
+        assert bad.status_code == 401
+        missing = client.post("/api/v1/auth/login", json={"name": "admin"})
+        assert missing.status_code == 422
+        assert missing.json()["problems"][0]["field"] == "body.password"
+
+
+def test_user_add_reads_the_password_from_stdin_and_refuses_weak_ones(tmp_path: Path):
+    def add(name: str, role: str, password: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-m", "server.cli", "user", "add", name, "--role", role,
+             "--data-dir", str(tmp_path)],
+            check=False, input=password + "\n", capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+
+    done = add("operator1", "operator", "twelve chars long")
+    assert done.returncode == 0, done.stderr
+    assert "operator1" in done.stdout and "twelve" not in done.stdout + done.stderr
+    weak = add("operator2", "operator", "short")
+    assert weak.returncode == 1 and "at least 12 characters" in weak.stderr
+    again = add("operator1", "reviewer", "another long password")
+    assert again.returncode == 1 and "exists already" in again.stderr
+
+
+def test_the_live_websocket_needs_a_token_and_then_streams(tmp_path: Path, monkeypatch):
+    from fastapi.testclient import TestClient
+    from starlette.websockets import WebSocketDisconnect
+
+    from server.app import create_app
+
+    monkeypatch.setenv("COILPILOT_ADMIN_PASSWORD", "a long enough secret")
+    settings = load_settings(data_dir=tmp_path, viser_port=_free_port())
+    with TestClient(create_app(settings)) as client:
+        with pytest.raises(WebSocketDisconnect) as refused, client.websocket_connect("/ws/live"):
+            pass
+        assert refused.value.code == 1008
+        token = client.post(
+            "/api/v1/auth/login", json={"name": "admin", "password": "a long enough secret"}
+        ).json()["token"]
+        with client.websocket_connect(f"/ws/live?token={token}") as ws:
+            kinds = set()
+            for _ in range(20):
+                message = ws.receive_json()
+                kinds.add(message["kind"])
+                if message["kind"] == "telemetry":
+                    assert message["session_state"] == "idle"
+                    assert isinstance(message["seq"], int)
+            assert "telemetry" in kinds
