@@ -1,0 +1,195 @@
+"""The recorder: every telemetry row of a treatment session, from the worker's ring into the
+database, in batches, with proof that none was lost.
+
+A thread drains the ring (control.telemetry via control.link) every ``interval_s`` and keeps
+up with it whether or not a session is being recorded, so that the ring never laps it. While
+a treatment session is active (:meth:`Recorder.begin` .. :meth:`Recorder.end`) the rows are
+written once ``chunk_rows`` (500, 1 s at 500 Hz) have gathered or ``max_latency_s`` has
+passed, as chunks of at most ``chunk_rows`` consecutive rows (server.db.telemetry: fuller
+chunks compress better, docs/storage.md). The chunks' sequence numbers let
+:func:`server.db.telemetry.sequence_gaps` prove afterwards that every row is there. Rows the
+ring overwrote before they were read are counted in :attr:`RecorderStats.lost` and reported
+through ``on_loss`` (the server logs them as an event): never silently.
+
+What a crash costs: rows are written at most ``max_latency_s`` (+ ``interval_s``) after they
+were produced, so a killed server loses at most that much of the tail; everything before is
+in the database. Marking such a session interrupted on the next start is the session API's
+job (issue 5, not built yet).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from sqlalchemy import Engine
+from sqlmodel import Session
+
+from control.link import WorkerLink
+from server.db.telemetry import write_chunk
+
+_log = logging.getLogger("uvicorn.error")
+
+
+@dataclass(frozen=True)
+class RecorderStats:
+    """What the recorder did so far.
+
+    Attributes:
+        rows_read: rows taken from the ring.
+        rows_written: rows written to the database (of the recorded sessions).
+        lost: rows overwritten in the ring before the recorder read them.
+        next_seq: the next sequence number it will read.
+        treatment_id: the session being recorded, or None.
+        errors: database writes that failed (each logged; the rows are kept and retried).
+    """
+
+    rows_read: int
+    rows_written: int
+    lost: int
+    next_seq: int
+    treatment_id: int | None
+    errors: int
+
+
+class Recorder:
+    """Drains the worker's telemetry into the database (module docstring)."""
+
+    def __init__(
+        self,
+        engine: Engine,
+        link: WorkerLink,
+        *,
+        interval_s: float = 0.2,
+        chunk_rows: int = 500,
+        max_latency_s: float = 1.0,
+        on_loss: Callable[[int, int], None] | None = None,
+    ) -> None:
+        self._engine, self._link = engine, link
+        self._interval_s, self._chunk_rows = interval_s, chunk_rows
+        self._max_latency_s = max_latency_s
+        self._on_loss = on_loss
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._next_seq = 0
+        self._treatment: int | None = None
+        self._pending: list[np.ndarray] = []
+        self._rows_read = self._rows_written = self._lost = self._errors = 0
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> None:
+        """Start draining from the ring's present end (older rows belong to no session)."""
+        ring = self._link.ring
+        self._next_seq = 0 if ring is None else ring.published
+        self._thread = threading.Thread(target=self._run, name="coilpilot-recorder", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Drain and write what is left, then stop the thread. Safe to call twice."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(10.0)
+            self._thread = None
+        self._drain()
+        self._flush()
+
+    # ------------------------------------------------------------------ sessions
+
+    def begin(self, treatment_id: int) -> int:
+        """Record every row from now on as ``treatment_id``'s; returns the first seq."""
+        with self._lock:
+            self._drain_locked()
+            self._flush_locked()
+            self._treatment = treatment_id
+            return self._next_seq
+
+    def end(self) -> int:
+        """Stop recording after writing everything read so far; returns the last seq + 1."""
+        with self._lock:
+            self._drain_locked()
+            self._flush_locked()
+            self._treatment = None
+            return self._next_seq
+
+    @property
+    def stats(self) -> RecorderStats:
+        """The counters (a consistent snapshot)."""
+        with self._lock:
+            return RecorderStats(
+                self._rows_read,
+                self._rows_written,
+                self._lost,
+                self._next_seq,
+                self._treatment,
+                self._errors,
+            )
+
+    # ------------------------------------------------------------------ the thread
+
+    def _run(self) -> None:
+        last_flush = time.monotonic()
+        while not self._stop.wait(self._interval_s):
+            try:
+                self._drain()
+                with self._lock:
+                    pending = sum(len(part) for part in self._pending)
+                    due = time.monotonic() - last_flush >= self._max_latency_s
+                    if pending >= self._chunk_rows or due:
+                        self._flush_locked()
+                        last_flush = time.monotonic()
+            except Exception:  # a recorder that dies silently would lose a session
+                _log.exception("recorder cycle failed; retrying")
+
+    def _drain(self) -> None:
+        with self._lock:
+            self._drain_locked()
+
+    def _flush(self) -> None:
+        with self._lock:
+            self._flush_locked()
+
+    def _drain_locked(self) -> None:
+        ring = self._link.ring
+        if ring is None:
+            return
+        read = ring.read_since(self._next_seq)
+        if read.lost:
+            self._lost += read.lost
+            _log.error(
+                "recorder: %d telemetry rows overwritten before they were read (from seq %d)",
+                read.lost,
+                self._next_seq,
+            )
+            if self._on_loss is not None:
+                self._on_loss(self._next_seq, read.lost)
+        self._next_seq = read.next_seq
+        self._rows_read += len(read.rows)
+        if self._treatment is not None and len(read.rows):
+            self._pending.append(read.rows)
+
+    def _flush_locked(self) -> None:
+        if not self._pending or self._treatment is None:
+            self._pending.clear()
+            return
+        rows = np.concatenate(self._pending)
+        # A gap (rows lost in the ring) splits chunks: each chunk is consecutive.
+        breaks = np.flatnonzero(np.diff(rows["seq"]) != 1) + 1
+        try:
+            with Session(self._engine) as db:
+                for part in np.split(rows, breaks):
+                    for start in range(0, len(part), self._chunk_rows):
+                        write_chunk(db, self._treatment, part[start : start + self._chunk_rows])
+                db.commit()
+        except Exception:
+            self._errors += 1
+            _log.exception("recorder: writing %d rows failed; kept for the next try", len(rows))
+            self._pending = [rows]
+            return
+        self._rows_written += len(rows)
+        self._pending.clear()

@@ -1,0 +1,57 @@
+"""The recorder against a real worker (twin, paced) and a real SQLite database: every row of a
+treatment session is stored, sequence numbers prove it, and rows outside a session are not."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+from sqlmodel import Session
+
+from control.link import WorkerLink
+from server import backends
+from server.db.engine import make_engine, migrate
+from server.db.models import Subject, TreatmentSession, User
+from server.db.telemetry import read_rows, sequence_gaps, stored_rows
+from server.recorder import Recorder
+
+
+def test_every_row_of_a_session_is_stored_and_none_outside_it(tmp_path: Path):
+    url = f"sqlite:///{tmp_path / 'rec.db'}"
+    migrate(url)
+    engine = make_engine(url)
+    with Session(engine) as db:
+        user = User(name="op", role="operator")
+        db.add(user)
+        db.commit()
+        subject = Subject(code="S01", created_by=user.id)
+        db.add(subject)
+        db.commit()
+        treatment = TreatmentSession(subject_id=subject.id, operator_id=user.id)
+        db.add(treatment)
+        db.commit()
+        treatment_id = treatment.id
+    link = WorkerLink(backends.factory(backends.BackendSpec(paced=True)))
+    link.start()
+    recorder = Recorder(engine, link, interval_s=0.05, chunk_rows=100)
+    try:
+        recorder.start()
+        time.sleep(0.3)  # rows before the session: read, not stored
+        first = recorder.begin(treatment_id)
+        time.sleep(1.5)
+        end = recorder.end()
+        time.sleep(0.3)
+    finally:
+        recorder.stop()
+        link.close()
+    stats = recorder.stats
+    assert stats.lost == 0 and stats.errors == 0
+    assert stats.rows_written == end - first > 600  # ~500 Hz for 1.5 s
+    with Session(engine) as db:
+        assert stored_rows(db, treatment_id) == end - first
+        assert sequence_gaps(db, treatment_id) == []
+        rows = read_rows(db, treatment_id)
+    np.testing.assert_array_equal(rows["seq"], np.arange(first, end))
+    assert np.all(np.diff(rows["t_s"]) > 0)
+    engine.dispose()
