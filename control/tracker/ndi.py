@@ -61,13 +61,11 @@ import numpy as np
 
 from control.arrays import float_field
 from control.errors import CoilPilotError, InvalidInput
-from control.frames import orthonormalize, validate_transform
 from control.tracker.protocol import (
     MISSING_TOOL,
     ToolPose,
-    ToolStatus,
     TrackerFrame,
-    validate_tool_pose,
+    measured_tool_pose,
 )
 
 logger = logging.getLogger(__name__)
@@ -346,16 +344,10 @@ def _tool_pose(
         fit_mm = math.nan
     if not (math.isfinite(fit_mm) and fit_mm >= 0.0):
         return MISSING_TOOL, Rejection.BAD_QUALITY
-    T[:3, 3] *= MM
-    name = f"tool {tool!r} pose"
     try:
-        T = validate_transform(T, name, tol=tolerance)
-        T[:3, :3] = orthonormalize(T[:3, :3], name)
-        pose = validate_tool_pose(ToolPose(T, fit_mm * MM, ToolStatus.OK), tool)
+        return measured_tool_pose(T, MM, fit_mm * MM, tool, tolerance), None
     except InvalidInput:
         return MISSING_TOOL, Rejection.NOT_RIGID
-    T.setflags(write=False)
-    return pose, None
 
 
 def _real_factory() -> TrackerFactory:

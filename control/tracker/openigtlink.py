@@ -70,13 +70,11 @@ import numpy as np
 
 from control.arrays import float_field
 from control.errors import InvalidInput
-from control.frames import orthonormalize, validate_transform
 from control.tracker.protocol import (
     MISSING_TOOL,
     ToolPose,
-    ToolStatus,
     TrackerFrame,
-    validate_tool_pose,
+    measured_tool_pose,
 )
 
 logger = logging.getLogger(__name__)
@@ -574,19 +572,14 @@ class OpenIGTLinkTracker:
                 f"tool {tool!r}: the matrix is not a finite 4x4 (shape {matrix.shape}); MISSING",
             )
             return MISSING_TOOL
-        matrix[:3, 3] *= self._scale
-        name = f"tool {tool!r} pose"
+        cfg = self._config
         try:
-            T_cam_tool = validate_transform(matrix, name, tol=self._config.rotation_tolerance)
-            T_cam_tool[:3, :3] = orthonormalize(T_cam_tool[:3, :3], name)
-            pose = validate_tool_pose(
-                ToolPose(T_cam_tool, self._config.assumed_fit_error_m, ToolStatus.OK), tool
+            return measured_tool_pose(
+                matrix, self._scale, cfg.assumed_fit_error_m, tool, cfg.rotation_tolerance
             )
         except InvalidInput as exc:
             self._reject(Rejection.NOT_RIGID, device, f"{exc}; MISSING")
             return MISSING_TOOL
-        T_cam_tool.setflags(write=False)
-        return pose
 
     def _reset_states(self) -> None:
         """Forget every tool's last message and the pending frames (new connection or

@@ -24,9 +24,9 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from control.arrays import Transform, Vec3, all_finite
+from control.arrays import FloatArray, Transform, Vec3, all_finite
 from control.errors import InvalidInput
-from control.frames import invert, transform_point, validate_transform
+from control.frames import invert, orthonormalize, transform_point, validate_transform
 
 NAN_POSE: Transform = np.full((4, 4), np.nan)
 """The pose of a tool that is not seen (shared, read-only)."""
@@ -161,4 +161,26 @@ def validate_tool_pose(pose: ToolPose, name: str) -> ToolPose:
         raise InvalidInput(
             f"tool {name!r} fit error must be finite and >= 0, got {pose.fit_error_m}"
         )
+    return pose
+
+
+def measured_tool_pose(
+    matrix: FloatArray, to_metres: float, fit_error_m: float, tool: str, tolerance: float
+) -> ToolPose:
+    """A backend's finite (4, 4) tool matrix as a validated, read-only OK :class:`ToolPose`:
+    the translation scaled to metres (``to_metres``: 1e-3 for mm), the rotation accepted if
+    rigid within ``tolerance`` (``|RᵀR − I|`` and ``|det R − 1|``) and then projected onto the
+    nearest rotation (float32 transport and rounded calibration matrices), then
+    :func:`validate_tool_pose`. ``matrix`` is modified in place.
+
+    Raises:
+        InvalidInput: the matrix is not a rigid transform within ``tolerance``, or the fit
+            error is not finite and non-negative (the message names the tool).
+    """
+    matrix[:3, 3] *= to_metres
+    name = f"tool {tool!r} pose"
+    T = validate_transform(matrix, name, tol=tolerance)
+    T[:3, :3] = orthonormalize(T[:3, :3], name)
+    pose = validate_tool_pose(ToolPose(T, fit_error_m, ToolStatus.OK), tool)
+    T.setflags(write=False)
     return pose
