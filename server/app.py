@@ -31,6 +31,7 @@ from pydantic import BaseModel, Field
 from control.errors import CoilPilotError, InvalidInput
 from control.link import LinkConfig, WorkerLink
 from server import backends
+from server.api import admin
 from server.auth import (
     LOGIN_TOKEN_LIFETIME,
     CurrentPrincipal,
@@ -134,6 +135,7 @@ def create_app(settings: Settings) -> FastAPI:
         lifespan=lifespan,
     )
     app.state.settings = settings
+    app.include_router(admin.router)
 
     @app.exception_handler(CoilPilotError)
     async def _coilpilot_error(request: Request, exc: CoilPilotError) -> JSONResponse:
