@@ -132,3 +132,21 @@ def test_an_admin_cannot_disable_themselves(client, admin):
     me = client.get("/api/v1/auth/me", headers=admin).json()
     response = client.post(f"/api/v1/users/{me['id']}/disable", headers=admin)
     assert response.status_code == 400 and "cannot disable themselves" in response.json()["detail"]
+
+
+PUBLIC = {"/api/v1/health", "/api/v1/auth/login", "/openapi.json", "/docs", "/redoc",
+          "/docs/oauth2-redirect"}  # fmt: skip
+
+
+def test_every_route_but_health_login_and_the_docs_needs_a_token(client):
+    """Walks the OpenAPI schema, so an endpoint added later without authentication fails."""
+    checked = 0
+    for path, operations in client.get("/openapi.json").json()["paths"].items():
+        if path in PUBLIC:
+            continue
+        concrete = path.replace("{user_id}", "1").replace("{token_id}", "1")
+        for method in operations:
+            response = client.request(method.upper(), concrete, json={})
+            assert response.status_code == 401, (method, path, response.status_code)
+            checked += 1
+    assert checked >= 8
