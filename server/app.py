@@ -31,7 +31,7 @@ from pydantic import BaseModel, Field
 from control.errors import CoilPilotError, InvalidInput
 from control.link import LinkConfig, WorkerLink
 from server import backends
-from server.api import admin
+from server.api import admin, subjects
 from server.auth import (
     LOGIN_TOKEN_LIFETIME,
     CurrentPrincipal,
@@ -136,6 +136,7 @@ def create_app(settings: Settings) -> FastAPI:
     )
     app.state.settings = settings
     app.include_router(admin.router)
+    app.include_router(subjects.router)
 
     @app.exception_handler(CoilPilotError)
     async def _coilpilot_error(request: Request, exc: CoilPilotError) -> JSONResponse:

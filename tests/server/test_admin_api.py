@@ -4,6 +4,7 @@ takes effect at once, and every refusal says why."""
 
 from __future__ import annotations
 
+import re
 import socket
 from pathlib import Path
 
@@ -144,7 +145,7 @@ def test_every_route_but_health_login_and_the_docs_needs_a_token(client):
     for path, operations in client.get("/openapi.json").json()["paths"].items():
         if path in PUBLIC:
             continue
-        concrete = path.replace("{user_id}", "1").replace("{token_id}", "1")
+        concrete = re.sub(r"\{[^}]+\}", "1", path)  # every path parameter
         for method in operations:
             response = client.request(method.upper(), concrete, json={})
             assert response.status_code == 401, (method, path, response.status_code)
