@@ -5,12 +5,15 @@ creates the data directory, starts the worker (``control.link.WorkerLink`` with 
 the settings name) and, on shutdown, stops it (the robot made safe by the worker). Routes are
 thin and reach the robot only through the link (``app.state.link``).
 
-The lifespan also starts the live broadcaster (server.live) and the 3D view (server.scene,
-viser on 127.0.0.1, moved at 30 Hz), and stops everything in reverse order.
+On start the lifespan migrates the database, marks sessions a dead server left running as
+interrupted, and creates the first administrator if there is no user. It then starts the
+live broadcaster (server.live) and the 3D view (server.scene, viser on 127.0.0.1, moved at
+30 Hz), and on shutdown stops everything in reverse order.
 
-Built so far (issue 5 in progress): ``GET /api/v1/health`` (no authentication: worker alive
-and telemetry age). The database, authentication, the session API and the authenticated
-live websocket and 3D-view proxy come next (docs/architecture.md).
+Routes built so far: ``GET /api/v1/health`` (no authentication), ``POST /api/v1/auth/login``,
+``GET /api/v1/auth/me``, ``/ws/live`` (token), the admin routes (server.api.admin) and the
+subjects (server.api.subjects). The session API, calibrations, registrations, targets and the
+3D-view proxy come next (docs/architecture.md).
 """
 
 from __future__ import annotations
@@ -27,6 +30,8 @@ from fastapi import FastAPI, HTTPException, Request, WebSocket, WebSocketDisconn
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
+from sqlalchemy import Engine
+from sqlmodel import Session, col, select
 
 from control.errors import CoilPilotError, InvalidInput
 from control.link import LinkConfig, WorkerLink
@@ -40,6 +45,8 @@ from server.auth import (
     principal_for,
 )
 from server.db.engine import make_engine, migrate
+from server.db.events import append_event
+from server.db.models import TreatmentSession
 from server.live import LiveBroadcaster
 from server.scene import Scene3D
 from server.settings import Settings
@@ -73,6 +80,34 @@ async def _move_scene(link: WorkerLink, scene: Scene3D) -> None:
         await asyncio.sleep(1.0 / SCENE_RATE_HZ)
 
 
+def mark_interrupted(engine: Engine) -> list[int]:
+    """Mark every treatment session that started and never ended as interrupted (the server
+    stopped or crashed under it), with an event each; returns their ids."""
+    with Session(engine) as db:
+        running = db.exec(
+            select(TreatmentSession).where(
+                col(TreatmentSession.started_at).is_not(None),
+                col(TreatmentSession.ended_at).is_(None),
+                col(TreatmentSession.interrupted).is_(False),
+            )
+        ).all()
+        ids = []
+        for treatment in running:
+            treatment.interrupted = True
+            treatment.outcome = treatment.outcome or "interrupted"
+            db.add(treatment)
+            append_event(
+                db,
+                kind="session.interrupted",
+                payload={"state": treatment.state, "last_seq": treatment.last_seq},
+                treatment_id=treatment.id,
+            )
+            if treatment.id is not None:
+                ids.append(treatment.id)
+        db.commit()
+        return ids
+
+
 class LoginRequest(BaseModel):
     """A user name and password."""
 
@@ -91,6 +126,13 @@ def create_app(settings: Settings) -> FastAPI:
         engine = make_engine(url)
         app.state.engine = engine
         given = settings.admin_password.get_secret_value() if settings.admin_password else None
+        interrupted = mark_interrupted(engine)
+        if interrupted:
+            _log.warning(
+                "treatment sessions %s were running when the server last stopped: marked "
+                "interrupted (their telemetry up to the stop is kept)",
+                ", ".join(str(i) for i in interrupted),
+            )
         generated = ensure_admin(engine, given)
         if generated is not None:
             _log.warning(

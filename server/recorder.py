@@ -13,8 +13,8 @@ through ``on_loss`` (the server logs them as an event): never silently.
 
 What a crash costs: rows are written at most ``max_latency_s`` (+ ``interval_s``) after they
 were produced, so a killed server loses at most that much of the tail; everything before is
-in the database. Marking such a session interrupted on the next start is the session API's
-job (issue 5, not built yet).
+in the database, and the next start marks the session interrupted (server.app
+``mark_interrupted``).
 """
 
 from __future__ import annotations

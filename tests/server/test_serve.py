@@ -172,3 +172,52 @@ def test_the_live_websocket_needs_a_token_and_then_streams(tmp_path: Path, monke
                     assert message["session_state"] == "idle"
                     assert isinstance(message["seq"], int)
             assert "telemetry" in kinds
+
+
+def test_a_session_left_running_by_a_dead_server_is_marked_interrupted_on_start(
+    tmp_path: Path,
+):
+    """What a crash leaves: a session started and never ended. (The end-to-end crash test,
+    killing a server mid-session, comes with the session API.)"""
+    from fastapi.testclient import TestClient
+    from sqlmodel import Session, select
+
+    from server.app import create_app
+    from server.db.engine import make_engine, migrate
+    from server.db.events import verify_chain
+    from server.db.models import EventLog, Subject, TreatmentSession, User, utc_now
+
+    url = f"sqlite:///{tmp_path / 'coilpilot.db'}"
+    migrate(url)
+    engine = make_engine(url)
+    with Session(engine) as db:
+        user = User(name="op", role="operator")
+        db.add(user)
+        db.commit()
+        subject = Subject(code="S1", created_by=user.id)
+        db.add(subject)
+        db.commit()
+        running = TreatmentSession(
+            subject_id=subject.id, operator_id=user.id, state="in_contact", started_at=utc_now()
+        )
+        ended = TreatmentSession(
+            subject_id=subject.id, operator_id=user.id, state="done", started_at=utc_now(),
+            ended_at=utc_now(), outcome="done",
+        )  # fmt: skip
+        db.add(running)
+        db.add(ended)
+        db.commit()
+        running_id, ended_id = running.id, ended.id
+    settings = load_settings(
+        data_dir=tmp_path, viser_port=_free_port(), admin_password="a long enough secret"
+    )
+    with TestClient(create_app(settings)):
+        pass
+    with Session(engine) as db:
+        assert db.get(TreatmentSession, running_id).interrupted
+        assert db.get(TreatmentSession, running_id).outcome == "interrupted"
+        assert not db.get(TreatmentSession, ended_id).interrupted
+        events = db.exec(select(EventLog).where(EventLog.kind == "session.interrupted")).all()
+        assert [e.treatment_id for e in events] == [running_id]
+        assert verify_chain(db).ok
+    engine.dispose()
