@@ -23,7 +23,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from bench import loop, twin
+from bench import loop, record, twin
 from bench.report import emit
 from control.errors import CoilPilotError
 from server.demo import DemoConfig, format_report, run_demo
@@ -134,6 +134,15 @@ def _parser() -> argparse.ArgumentParser:
         "--baseline-s", type=float, default=10.0, help="trivial-loop baseline [s] (0: none)"
     )
     loop_bench.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    record_bench = target.add_parser(
+        "record",
+        help="the recorder: every 500 Hz sample of a session into the database",
+        description="Run the worker on the paced twin through a full session while the "
+        "recorder stores it in a fresh SQLite file; report samples expected, stored and lost, "
+        "the database size per 30 minutes and the overview time (bench/record.py).",
+    )
+    record_bench.add_argument("--seconds", type=_seconds, default=60.0, help="wall time [s]")
+    record_bench.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     return parser
 
 
@@ -183,6 +192,12 @@ def _experiment(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
+    if args.bench == "record":
+        try:
+            emit(record.measure(args.seconds), args.out)
+        except CoilPilotError as exc:
+            return _fail("bench record", exc)
+        return 0
     if args.bench == "loop":
         if not 0.0 <= args.baseline_s <= 600.0:
             return _fail("bench loop", ValueError("--baseline-s must be in [0, 600]"))

@@ -61,3 +61,16 @@ def test_loop_benchmark_refuses_a_bad_duration(capsys):
     with pytest.raises(SystemExit):
         cli.main(["bench", "loop", "--seconds", "0.5"])
     assert "must be in [2, 3600]" in capsys.readouterr().err
+
+
+def test_record_benchmark_stores_every_sample_and_prints_its_figures(capsys, tmp_path):
+    from server import cli
+
+    out = tmp_path / "record.json"
+    assert cli.main(["bench", "record", "--seconds", "3", "--out", str(out)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert json.loads(out.read_text()) == report
+    assert report["samples_expected"] > 500
+    assert report["samples_stored"] == report["samples_expected"]
+    assert report["lost_samples"] == 0 and report["sequence_gaps"] == 0
+    assert report["mb_per_30min"] > 0 and report["overview_30min_ms"] is None
