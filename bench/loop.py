@@ -37,14 +37,13 @@ from typing import Any
 import numpy as np
 
 from bench.report import emit
-from control import controller as ctl
-from control import ipc, session
-from control.link import WorkerLink
+from bench.session import prepare_and_plan, twin_setup
+from control import session
+from control.link import WorkerLink, WorkerUnavailable
 from control.telemetry import Flag
 from control.worker import PHASE_CODES, WorkerConfig
 from server import backends
-from sim.experiments import ground_truth_setup
-from sim.twin import Twin, TwinParams
+from sim.twin import TwinParams
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -115,24 +114,15 @@ def _cpu_s(pid: int) -> float:
 def measure(seconds: float) -> dict[str, Any]:
     """The figures of one worker run of ``seconds`` wall seconds (module docstring)."""
     params = TwinParams()
-    twin = Twin(params)
-    twin.run_periods(20)
-    setup = ground_truth_setup(twin)
+    setup = twin_setup(params)
     link = WorkerLink(backends.factory(backends.BackendSpec(twin=params, paced=True)))
     link.start()
     try:
         pid = link.health().pid
-        assert pid is not None
+        if pid is None:
+            raise WorkerUnavailable("the worker has no process id")
         cpu0, wall0 = _cpu_s(pid), time.monotonic()
-        link.request(ipc.Prepare(setup, ctl.ControllerParams(), 1, 1, 1))
-        while True:
-            try:
-                link.request(ipc.RequestPlan(1))
-                break
-            except Exception:  # the first headband frame comes ~30 ms after the start
-                if time.monotonic() - wall0 > 5.0:
-                    raise
-                time.sleep(0.05)
+        prepare_and_plan(link, setup)
         link.request(session.Confirm("bench", 1))
         time.sleep(max(0.0, seconds - (time.monotonic() - wall0)))
         cpu1, wall1 = _cpu_s(pid), time.monotonic()

@@ -28,8 +28,9 @@ from typing import Any
 from sqlmodel import Session
 
 from bench.report import emit
+from bench.session import prepare_and_plan, twin_setup
 from control import controller as ctl
-from control import ipc, session
+from control import session
 from control.errors import CoilPilotError
 from control.link import WorkerLink
 from server import backends
@@ -37,8 +38,7 @@ from server.db.engine import make_engine, migrate
 from server.db.models import Subject, TreatmentSession, User
 from server.db.telemetry import overview, sequence_gaps, stored_rows
 from server.recorder import Recorder
-from sim.experiments import ground_truth_setup
-from sim.twin import Twin, TwinParams
+from sim.twin import TwinParams
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -83,24 +83,14 @@ def measure(seconds: float, database_url: str | None = None) -> dict[str, Any]:
         treatment_id = _treatment(engine)
         size_before = db_file.stat().st_size if db_file.exists() else 0
         params = TwinParams()
-        twin = Twin(params)
-        twin.run_periods(20)
-        setup = ground_truth_setup(twin)
+        setup = twin_setup(params)
         link = WorkerLink(backends.factory(backends.BackendSpec(twin=params, paced=True)))
         link.start()
         recorder = Recorder(engine, link)
         try:
             recorder.start()
-            link.request(ipc.Prepare(setup, ctl.ControllerParams(), 1, 1, 1))
             started = time.monotonic()
-            while True:
-                try:
-                    link.request(ipc.RequestPlan(1))
-                    break
-                except CoilPilotError:  # the first headband frame comes ~30 ms after the start
-                    if time.monotonic() - started > 5.0:
-                        raise
-                    time.sleep(0.05)
+            prepare_and_plan(link, setup)
             first = recorder.begin(treatment_id)
             link.request(session.Confirm("bench", 1))
             time.sleep(max(0.0, seconds - (time.monotonic() - started)))

@@ -1,7 +1,8 @@
 """The control loop: read robot and tracker, run the controller step, send its commands.
 
-One loop for every executor: the twin's experiment runner calls :func:`run` directly, and the
-worker process (issue 4) will run the same loop inside its process with IPC around it. Time is
+The twin's experiment runner calls :func:`run` directly; the worker process
+(control.worker) runs its own loop around the same controller step, with IPC and the session,
+and shares :func:`make_safe` with this one. Time is
 the robot's period clock (:meth:`Robot.init_period`: monotonic on the real UR, simulated on
 the twin). Every cycle passes the controller's safety supervisor before a command goes out,
 and the robot is made safe in ``finally:`` whatever happened (a refused command, an exception,

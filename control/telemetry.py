@@ -6,9 +6,10 @@ block: a header of two little-endian int64 (``published``: how many rows were wr
 ``capacity``), then ``capacity`` rows. Row ``seq`` (0, 1, 2, ...) lives at slot
 ``seq % capacity`` and carries its own ``seq``.
 
-Writer: fill the slot, then publish by storing ``published = seq + 1`` (one aligned 8-byte
-store; x86-64 and ARM64 keep the order of a single writer's stores as seen by a reader that
-copies after loading ``published``, and the reader's check below catches what it cannot).
+Writer (:meth:`TelemetryRing.write`): fill the slot, then publish by storing ``published =
+seq + 1`` (one aligned 8-byte store; x86-64 and ARM64 keep the order of a single writer's
+stores as seen by a reader that copies after loading ``published``, and the reader's check
+below catches what it cannot).
 Reader (:meth:`TelemetryRing.read_since`): load ``published``, copy the wanted slots, then
 check each copied row's ``seq``: a row the writer overwrote while it was being copied (the
 reader fell more than ``capacity`` rows behind) carries a newer ``seq`` and is dropped and
@@ -189,19 +190,10 @@ class TelemetryRing:
         """Rows written so far (the next row's sequence number)."""
         return int(self._header[0])
 
-    def slot(self, seq: int) -> np.void:
-        """The writer's row for sequence number ``seq`` (fill it, then :meth:`publish`)."""
-        row: np.void = self._rows[seq % self._capacity]
-        return row
-
     def write(self, seq: int, values: tuple[object, ...]) -> None:
         """Fill row ``seq`` with ``values`` (in :data:`TELEMETRY_DTYPE`'s field order, ``seq``
         first) and publish it."""
         self._rows[seq % self._capacity] = values
-        self._header[0] = seq + 1
-
-    def publish(self, seq: int) -> None:
-        """Make rows up to ``seq`` visible to readers (after the slot was filled)."""
         self._header[0] = seq + 1
 
     def latest(self) -> npt.NDArray[np.void] | None:

@@ -42,10 +42,11 @@ import numpy as np
 
 from control import controller as ctl
 from control import session
+from control.arrays import FloatArray, float_field
 from control.commands import ForceMode
 from control.errors import CoilPilotError, InvalidInput
 from control.execute import send_all
-from control.frames import matrix_to_ur_pose, quat_from_matrix
+from control.frames import matrix_to_ur_pose, quat_from_matrix, transform_point
 from control.ipc import (
     OPERATOR_EVENTS,
     Envelope,
@@ -56,7 +57,7 @@ from control.ipc import (
     WorkerEvent,
     session_summary,
 )
-from control.loop import make_safe, read
+from control.loop import make_safe
 from control.robot.protocol import CONTROL_PERIOD_S, Robot
 from control.safety import Reaction
 from control.telemetry import Flag, TelemetryRing
@@ -136,9 +137,7 @@ class WorkerConfig:
 
     def __post_init__(self) -> None:
         for name in ("period_s", "server_timeout_s"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0.0):
-                raise InvalidInput(f"WorkerConfig.{name} must be a positive number, got {value!r}")
+            float_field(self, name, low=0.0, low_open=True)
         count = self.commands_per_cycle
         if isinstance(count, bool) or not isinstance(count, int) or count < 1:
             raise InvalidInput(f"WorkerConfig.commands_per_cycle must be >= 1, got {count!r}")
@@ -187,6 +186,7 @@ class Worker:
         self._robot_flags: tuple[bool, bool, bool, bool] | None = None
         self._server_lost = False
         self._stepped = False
+        self._reading: tuple[FloatArray, FloatArray, TrackerFrame | None] = (_NAN6, _NAN6, None)
         self._coil: tuple[np.ndarray, bool] = _NO_MARKER
         self._head: tuple[np.ndarray, bool] = _NO_MARKER
         self._wall_prev: float | None = None
@@ -252,8 +252,13 @@ class Worker:
         return max(cycle_s - self.config.period_s, 0.0)
 
     def _measure(self, t: float) -> ctl.Measurement | None:
+        """This cycle's readings, validated; they are also kept as read for the telemetry row
+        (each robot and tracker read happens once per cycle)."""
+        frame = self.tracker.latest_frame()
+        pose, wrench = self.robot.tcp_pose(), self.robot.tcp_force()
+        self._reading = (pose, wrench, frame)
         try:
-            return read(self.robot, self.tracker, t)
+            return ctl.measure(t, pose, wrench, self.robot.tcp_speed(), frame)
         except CoilPilotError as exc:
             self._halt(f"robot readings unusable: {exc}", robot=True)
             return None
@@ -529,12 +534,8 @@ class Worker:
         """Write this cycle's telemetry row (one tuple assignment: field by field costs
         ~0.35 µs each) and publish it."""
         seq = self.cycles
-        frame = self.tracker.latest_frame()
+        tcp_pose, wrench_meas, frame = self._reading
         state = self._state
-        try:
-            tcp_pose, wrench_meas = self.robot.tcp_pose(), self.robot.tcp_force()
-        except CoilPilotError:
-            tcp_pose = wrench_meas = _NAN6
         frame_number = -1 if frame is None else frame.frame_number
         new_frame = frame_number > self._last_frame
         if new_frame:  # the markers change at the tracker's rate, not the loop's
@@ -643,8 +644,9 @@ def plan_preview(
         return {"plan_id": plan_id, "duration_s": 0.0, "clearance_m": None, "path": []}
     samples = plan.sample(dt_s)
     points = samples.position
-    T_base_marker = state.T_base_target @ setup.T_target_marker
-    centre = T_base_marker[:3, :3] @ setup.sphere_centre_marker + T_base_marker[:3, 3]
+    centre = transform_point(
+        state.T_base_target @ setup.T_target_marker, setup.sphere_centre_marker
+    )
     free = samples.phase <= 2
     distances = np.linalg.norm(points[free] - centre, axis=1) - setup.sphere_radius
     return {

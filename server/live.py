@@ -19,7 +19,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import time
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
@@ -91,7 +90,6 @@ class Client:
     wake: asyncio.Event = field(default_factory=asyncio.Event)
     dropped_telemetry: int = 0
     dropped_events: int = 0
-    joined_s: float = field(default_factory=time.monotonic)
 
     def take(self) -> list[dict[str, Any]]:
         """Everything to send now: the pending events, then the newest telemetry."""

@@ -37,7 +37,7 @@ from sim.twin import Twin, TwinParams
 
 
 @dataclass(frozen=True)
-class StageMove:
+class StageShift:
     """Move the head stage by ``offset`` (3,) [m], base axes, from ``at_s`` over ``duration_s``
     (linear; 0 = a step)."""
 
@@ -48,7 +48,7 @@ class StageMove:
     def __post_init__(self) -> None:
         float_field(self, "at_s", low=0.0)
         float_field(self, "duration_s", low=0.0)
-        object.__setattr__(self, "offset", tuple(as_vec3(self.offset, "StageMove.offset")))
+        object.__setattr__(self, "offset", tuple(as_vec3(self.offset, "StageShift.offset")))
 
     def __call__(self, t: float) -> Vec3:
         """The stage offset (3,) [m] at simulated time ``t`` [s]."""
@@ -78,7 +78,7 @@ class TwinFaults:
 
     occlusions: Mapping[str, tuple[Window, ...]] = field(default_factory=dict)
     frozen: tuple[Window, ...] = ()
-    stage: StageMove | None = None
+    stage: StageShift | None = None
     protective_stop_at_s: float | None = None
     marker_shift: MarkerShift | None = None
 

@@ -13,11 +13,15 @@ from control.errors import InvalidInput
 from control.telemetry import TELEMETRY_DTYPE, TelemetryRing
 
 
+def _row(seq: int) -> tuple[object, ...]:
+    row = np.zeros(1, TELEMETRY_DTYPE)[0]
+    row["seq"], row["t_s"], row["e_m"] = seq, seq * 0.002, seq * 1e-3
+    return row.item()
+
+
 def _write(ring: TelemetryRing, start: int, count: int) -> None:
     for seq in range(start, start + count):
-        row = ring.slot(seq)
-        row["seq"], row["t_s"], row["e_m"] = seq, seq * 0.002, seq * 1e-3
-        ring.publish(seq)
+        ring.write(seq, _row(seq))
 
 
 @pytest.fixture
@@ -52,7 +56,7 @@ def test_a_row_overwritten_while_being_read_is_dropped_and_counted(ring):
     _write(ring, 0, 64)
     # The writer laps the reader between its load of `published` and its copy: simulate by
     # overwriting slot 0 with row 64 without publishing it yet.
-    ring.slot(64)["seq"] = 64
+    ring._rows[0] = _row(64)
     read = ring.read_since(0)
     assert read.rows["seq"][0] == 1 and read.lost == 1
     assert read.next_seq == 64

@@ -20,15 +20,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bench.session import prepare_and_plan, twin_setup
 from control import controller as ctl
 from control import ipc, session
 from control.link import CommandRefused, LinkConfig, WorkerBusy, WorkerLink, WorkerUnavailable
 from control.telemetry import Flag
 from control.worker import PHASE_CODES, SESSION_STATE_CODES
 from server import backends
-from sim.experiments import ExperimentConfig, InContactStart, ground_truth_setup, in_contact_pose
-from sim.faults import MarkerShift, StageMove, TwinFaults
-from sim.twin import Twin, TwinParams
+from sim.experiments import ExperimentConfig, InContactStart, in_contact_pose
+from sim.faults import MarkerShift, StageShift, TwinFaults
+from sim.twin import TwinParams
 
 CONTACT_BY_S = 2.5
 """Robot time [s] by which force control has started after the plan is confirmed."""
@@ -43,13 +44,7 @@ def _contact_params() -> TwinParams:
 PARAMS = _contact_params()
 
 
-def _setup() -> ctl.Setup:
-    twin = Twin(PARAMS)
-    twin.run_periods(20)
-    return ground_truth_setup(twin)
-
-
-SETUP = _setup()
+SETUP = twin_setup(PARAMS)
 
 
 def _link(faults: TwinFaults | None = None, **config: object) -> WorkerLink:
@@ -59,16 +54,7 @@ def _link(faults: TwinFaults | None = None, **config: object) -> WorkerLink:
 
 def _in_contact(link: WorkerLink) -> None:
     """Prepare, plan from the resting coil, confirm, and wait for force control."""
-    link.request(ipc.Prepare(SETUP, ctl.ControllerParams(), 1, 1, 1))
-    deadline = time.monotonic() + 5.0
-    while True:  # the first headband frame arrives ~30 ms after the twin starts
-        try:
-            link.request(ipc.RequestPlan(7, start_in_contact=True))
-            break
-        except CommandRefused as exc:
-            if "not tracked" not in str(exc) or time.monotonic() > deadline:
-                raise
-            time.sleep(0.05)
+    prepare_and_plan(link, SETUP, plan_id=7, start_in_contact=True)
     link.request(session.Confirm("tester", 7))
     started = link.wait_for(ipc.EventKind.CONTROLLER, 10.0, text="force control started")
     assert started is not None, _events_text(link)
@@ -208,7 +194,7 @@ def test_a_push_into_the_coil_above_the_force_abort_stops():
     T_base_tool = PARAMS.start_tool_pose
     assert T_base_tool is not None
     x, y, z = (float(v) for v in -T_base_tool[:3, 2] * 0.01)  # 10 mm into the coil in 0.1 s
-    faults = TwinFaults(stage=StageMove(at_s=3.5, offset=(x, y, z), duration_s=0.1))
+    faults = TwinFaults(stage=StageShift(at_s=3.5, offset=(x, y, z), duration_s=0.1))
     with _link(faults) as link:
         _in_contact(link)
         _wait_state(link, "fault", 6.0)

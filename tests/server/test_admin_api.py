@@ -5,11 +5,11 @@ takes effect at once, and every refusal says why."""
 from __future__ import annotations
 
 import re
-import socket
 from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
+from support.net import free_port
 
 from server.app import create_app
 from server.settings import load_settings
@@ -17,17 +17,11 @@ from server.settings import load_settings
 ADMIN_PASSWORD = "the admin's long password"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.fixture(scope="module")
 def client(tmp_path_factory: pytest.TempPathFactory):
     data = tmp_path_factory.mktemp("console")
     settings = load_settings(
-        data_dir=Path(data), viser_port=_free_port(), admin_password=ADMIN_PASSWORD
+        data_dir=Path(data), viser_port=free_port(), admin_password=ADMIN_PASSWORD
     )
     with TestClient(create_app(settings)) as test_client:
         yield test_client

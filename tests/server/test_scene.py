@@ -7,17 +7,12 @@ import socket
 
 import numpy as np
 import pytest
+from support.net import free_port
 from viser import _messages
 
 from control.frames import make_transform, matrix_to_ur_pose, rotvec_to_matrix
 from control.telemetry import TELEMETRY_DTYPE
 from server.scene import FORCE_SCALE_M_PER_N, Scene3D, SceneGeometry, ShareRefused
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _external_ip() -> str | None:
@@ -32,7 +27,7 @@ def _external_ip() -> str | None:
 
 @pytest.fixture
 def scene():
-    view = Scene3D(_free_port())
+    view = Scene3D(free_port())
     yield view
     view.close()
 

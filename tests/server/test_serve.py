@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -13,23 +12,18 @@ from pathlib import Path
 
 import httpx
 import pytest
+from support.net import free_port
 
 from control.errors import InvalidInput
 from server.settings import load_settings
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def test_serve_starts_the_worker_reports_health_and_stops_it(tmp_path: Path):
-    port = _free_port()
+    port = free_port()
     env = {
         **os.environ,
         "COILPILOT_WORKER_READY_TIMEOUT_S": "60",
-        "COILPILOT_VISER_PORT": str(_free_port()),
+        "COILPILOT_VISER_PORT": str(free_port()),
     }
     process = subprocess.Popen(
         [
@@ -109,7 +103,7 @@ def test_first_start_makes_an_admin_who_can_log_in_and_everything_else_needs_a_t
     from server.app import create_app
 
     monkeypatch.setenv("COILPILOT_ADMIN_PASSWORD", "a long enough secret")
-    settings = load_settings(data_dir=tmp_path, viser_port=_free_port())
+    settings = load_settings(data_dir=tmp_path, viser_port=free_port())
     with TestClient(create_app(settings)) as client:
         assert (tmp_path / "coilpilot.db").is_file()
         assert client.get("/api/v1/health").status_code == 200
@@ -155,7 +149,7 @@ def test_the_live_websocket_needs_a_token_and_then_streams(tmp_path: Path, monke
     from server.app import create_app
 
     monkeypatch.setenv("COILPILOT_ADMIN_PASSWORD", "a long enough secret")
-    settings = load_settings(data_dir=tmp_path, viser_port=_free_port())
+    settings = load_settings(data_dir=tmp_path, viser_port=free_port())
     with TestClient(create_app(settings)) as client:
         with pytest.raises(WebSocketDisconnect) as refused, client.websocket_connect("/ws/live"):
             pass
@@ -209,7 +203,7 @@ def test_a_session_left_running_by_a_dead_server_is_marked_interrupted_on_start(
         db.commit()
         running_id, ended_id = running.id, ended.id
     settings = load_settings(
-        data_dir=tmp_path, viser_port=_free_port(), admin_password="a long enough secret"
+        data_dir=tmp_path, viser_port=free_port(), admin_password="a long enough secret"
     )
     with TestClient(create_app(settings)):
         pass

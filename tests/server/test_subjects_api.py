@@ -4,12 +4,12 @@ hash-chained event log with its user."""
 
 from __future__ import annotations
 
-import socket
 from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
 from sqlmodel import Session, select
+from support.net import free_port
 
 from server.app import create_app
 from server.db.events import verify_chain
@@ -19,17 +19,11 @@ from server.settings import load_settings
 ADMIN_PASSWORD = "the admin's long password"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.fixture(scope="module")
 def client(tmp_path_factory: pytest.TempPathFactory):
     settings = load_settings(
         data_dir=Path(tmp_path_factory.mktemp("console")),
-        viser_port=_free_port(),
+        viser_port=free_port(),
         admin_password=ADMIN_PASSWORD,
     )
     with TestClient(create_app(settings)) as test_client:

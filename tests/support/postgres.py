@@ -24,7 +24,6 @@ import itertools
 import os
 import pwd
 import shutil
-import socket
 import subprocess
 import tempfile
 from collections.abc import Callable, Iterator
@@ -32,6 +31,8 @@ from pathlib import Path
 
 import psycopg
 import pytest
+
+from support.net import free_port
 
 _CLUSTER = pytest.StashKey["PostgresCluster"]()
 _START_TIMEOUT_S = 60
@@ -49,13 +50,6 @@ def _binaries() -> Path:
             "package (apt-get install postgresql); install it and run again."
         )
     return Path(found[-1]).parent
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        port: int = probe.getsockname()[1]
-        return port
 
 
 class PostgresCluster:
@@ -76,7 +70,7 @@ class PostgresCluster:
             os.chown(self.root, account.pw_uid, account.pw_gid)
             self._prefix = ["runuser", "-u", "postgres", "--"]
         self.data = self.root / "data"
-        self.port = _free_port()
+        self.port = free_port()
         self._names = itertools.count(1)
         self._started = False
 
@@ -127,7 +121,7 @@ class PostgresCluster:
             except RuntimeError:
                 if attempt == 2:
                     raise
-                self.port = _free_port()
+                self.port = free_port()
             else:
                 self._started = True
                 return
