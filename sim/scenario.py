@@ -343,6 +343,16 @@ class _Table:
         too_high = high is not None and (number >= high if high_open else number > high)
         if too_low or too_high:
             self.fail(label, f"{label} must be {allowed}, got {_found(value)}")
+        if unit in _MILLI_UNITS:
+            # A value inside an open bound in mm can fall onto it in metres (5e-324 mm is 0 m).
+            si = _milli(number)
+            if (low is not None and low_open and si <= _milli(low)) or (
+                high is not None and high_open and si >= _milli(high)
+            ):
+                self.fail(
+                    label,
+                    f"{label} must be {allowed}, got {_found(value)}, which is {si:g} in SI units",
+                )
         return number
 
     def integer(self, key: str, *, low: int, high: int) -> int | None:
@@ -436,6 +446,10 @@ def _building(source: str, table: str) -> Iterator[None]:
     except InvalidInput as exc:
         label = f"[{table}]" if table else "scenario"
         raise ScenarioError(source, f"{label} {exc}", label) from exc
+
+
+_MILLI_UNITS = frozenset({"mm", "mm/s", "ms"})
+"""Units the scenario converts to SI by × 10⁻³ (:func:`_milli`)."""
 
 
 def _milli(value: float) -> float:

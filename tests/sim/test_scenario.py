@@ -769,3 +769,17 @@ def test_schedule_forces_are_accepted_exactly_when_ordered(f_low: float, f_high:
 def test_dates_are_not_numbers() -> None:
     with pytest.raises(ScenarioError, match="date/time"):
         parse_scenario({"duration_s": datetime.time(1, 2)})
+
+
+@pytest.mark.parametrize(
+    ("data", "key"),
+    [
+        ({"force": {"e0_floor_mm": 5e-324}}, "force.e0_floor_mm"),
+        ({"stage": {"speed_mm_s": 5e-324}}, "stage.speed_mm_s"),
+    ],
+)
+def test_a_value_that_vanishes_in_si_units_is_refused_at_its_key(data, key):
+    """Hypothesis found it: 5e-324 mm passes an open lower bound of 0 mm but is 0 m."""
+    with pytest.raises(ScenarioError, match="which is 0 in SI units") as error:
+        parse_scenario(data, "tiny")
+    assert error.value.key == key
