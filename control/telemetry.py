@@ -37,6 +37,7 @@ TELEMETRY_DTYPE = np.dtype(
     [
         ("seq", "<i8"),
         ("t_s", "<f8"),
+        ("mono_s", "<f8"),
         ("cycle", "<i8"),
         ("session_state", "u1"),
         ("phase", "u1"),
@@ -63,7 +64,9 @@ TELEMETRY_DTYPE = np.dtype(
 )
 """One cycle (module docstring for frames and units).
 
-``t_s``: the cycle's start on the robot's period clock; ``cycle``: the worker's cycle count;
+``t_s``: the cycle's start on the robot's period clock; ``mono_s``: the same instant on the
+host's monotonic clock (``time.monotonic()``, shared by every process on the machine: the
+live stream's latency is measured against it); ``cycle``: the worker's cycle count;
 ``session_state`` / ``phase``: indexes into :data:`SESSION_STATE_CODES` /
 :data:`PHASE_CODES`; ``flags``: :class:`Flag` bits; ``wrench_cmd``: the force-mode wrench sent
 (task = tool axes; NaN when not in force mode); ``wrench_meas``: the measured TCP wrench, base

@@ -190,6 +190,7 @@ class Worker:
         self._coil: tuple[np.ndarray, bool] = _NO_MARKER
         self._head: tuple[np.ndarray, bool] = _NO_MARKER
         self._wall_prev: float | None = None
+        self._mono = math.nan
 
     # ------------------------------------------------------------------ events
 
@@ -221,7 +222,8 @@ class Worker:
         """One control cycle at robot time ``t`` (module docstring)."""
         wall = time.perf_counter()
         self._t = t
-        self._worker_beat.value = time.monotonic()
+        self._mono = time.monotonic()
+        self._worker_beat.value = self._mono
         cycle_s = math.nan if self._wall_prev is None else wall - self._wall_prev
         late_s = self._lateness(cycle_s)
         self._wall_prev = wall
@@ -588,6 +590,7 @@ class Worker:
             (
                 seq,
                 t,
+                self._mono,
                 seq,
                 _STATE_CODE[self.session.state],
                 _PHASE_CODE[None if state is None else state.phase],

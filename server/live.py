@@ -67,6 +67,7 @@ def row_message(row: np.void) -> dict[str, Any]:
         "kind": "telemetry",
         "seq": int(row["seq"]),
         "t_s": float(row["t_s"]),
+        "mono_s": float(row["mono_s"]),
         "session_state": SESSION_STATE_CODES[int(row["session_state"])].value,
         "phase": None if phase is None else phase.value,
         "flags": sorted(f.name for f in Flag if f.name and flags & f.value),
