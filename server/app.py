@@ -10,10 +10,13 @@ interrupted, and creates the first administrator if there is no user. It then st
 live broadcaster (server.live) and the 3D view (server.scene, viser on 127.0.0.1, moved at
 30 Hz), and on shutdown stops everything in reverse order.
 
-Routes built so far: ``GET /api/v1/health`` (no authentication), ``POST /api/v1/auth/login``,
-``GET /api/v1/auth/me``, ``/ws/live`` (token), the admin routes (server.api.admin) and the
-subjects (server.api.subjects). The session API, calibrations, registrations, targets and the
-3D-view proxy come next (docs/architecture.md).
+Routes: ``GET /api/v1/health`` (no authentication), ``POST /api/v1/auth/login``,
+``GET /api/v1/auth/me``, ``/ws/live`` (token), the admin routes (server.api.admin), subjects
+(server.api.subjects), calibrations (server.api.calibrations), registrations and targets
+(server.api.navigation), sessions, the control lock and robot/tracker status
+(server.api.sessions, over server.treatments), and the authenticated 3D view at ``/view/``
+(server.viewproxy). Typed errors map to HTTP: NotFound 404, InvalidInput 400, a state conflict,
+a held lock or a refused command 409, a busy or lost worker 503.
 """
 
 from __future__ import annotations
@@ -34,9 +37,10 @@ from sqlalchemy import Engine
 from sqlmodel import Session, col, select
 
 from control.errors import CoilPilotError, InvalidInput
-from control.link import LinkConfig, WorkerLink
-from server import backends
-from server.api import admin, subjects
+from control.link import CommandRefused, LinkConfig, WorkerBusy, WorkerLink, WorkerUnavailable
+from control.session import IllegalTransition
+from server import backends, installation
+from server.api import admin, calibrations, navigation, sessions, subjects
 from server.auth import (
     LOGIN_TOKEN_LIFETIME,
     CurrentPrincipal,
@@ -44,12 +48,16 @@ from server.auth import (
     login,
     principal_for,
 )
+from server.control_lock import ControlLock, LockRequired
 from server.db.engine import make_engine, migrate
 from server.db.events import append_event
 from server.db.models import TreatmentSession
 from server.live import LiveBroadcaster
+from server.recorder import Recorder
 from server.scene import Scene3D
 from server.settings import Settings
+from server.treatments import Conflict, NotFound, TreatmentRunner
+from server.viewproxy import mount_view_proxy
 
 _log = logging.getLogger("uvicorn.error")  # the server's lifecycle lines go with uvicorn's
 
@@ -61,6 +69,31 @@ def _backend_spec(settings: Settings) -> backends.BackendSpec:
         robot=backends.parse_robot(settings.robot),
         tracker=backends.parse_tracker(settings.tracker),
     )
+
+
+def _installation(settings: Settings, spec: backends.BackendSpec) -> installation.Installation:
+    """The site's geometry: the twin's own, or the file ``COILPILOT_INSTALLATION_FILE``."""
+    if settings.installation_file is not None:
+        return installation.from_file(settings.installation_file)
+    if spec.robot.kind == "twin":
+        return installation.for_twin(spec.twin)
+    raise InvalidInput(
+        "COILPILOT_INSTALLATION_FILE must name the site's installation file (coil, marker "
+        "and stylus geometry, docs/installation.md) when the robot is not the twin"
+    )
+
+
+def _status_of(exc: CoilPilotError) -> int:
+    """The HTTP status of a typed error (module docstring of server.api.sessions)."""
+    if isinstance(exc, NotFound):
+        return 404
+    if isinstance(exc, WorkerBusy | WorkerUnavailable):
+        return 503
+    if isinstance(exc, Conflict | LockRequired | CommandRefused | IllegalTransition):
+        return 409
+    if isinstance(exc, InvalidInput):
+        return 400
+    return 409
 
 
 SCENE_RATE_HZ = 30.0
@@ -141,14 +174,24 @@ def create_app(settings: Settings) -> FastAPI:
                 generated,
                 API,
             )
+        spec = _backend_spec(settings)
+        app.state.installation = _installation(settings, spec)
         link = WorkerLink(
-            backends.factory(_backend_spec(settings)),
+            backends.factory(spec),
             LinkConfig(ready_timeout_s=settings.worker_ready_timeout_s),
         )
         ready = link.start()
         _log.info("%s", ready.message)
         app.state.link = link
         app.state.started_monotonic = time.monotonic()
+        recorder = Recorder(engine, link)
+        recorder.start()
+        app.state.recorder = recorder
+        lock = ControlLock()
+        app.state.control_lock = lock
+        treatments = TreatmentRunner(engine, link, recorder, lock, app.state.installation)
+        treatments.start()
+        app.state.treatments = treatments
         live = LiveBroadcaster(link, settings.live_rate_hz)
         live.start()
         app.state.live = live
@@ -165,7 +208,10 @@ def create_app(settings: Settings) -> FastAPI:
                 await scene_task
             scene.close()
             await live.stop()
+            treatments.stop()
             code = link.stop()
+            treatments.stop()  # the worker's last events (EXIT) into the log
+            recorder.stop()
             link.close()
             _log.info("controller worker stopped (exit code %s)", code)
             engine.dispose()
@@ -177,13 +223,23 @@ def create_app(settings: Settings) -> FastAPI:
         lifespan=lifespan,
     )
     app.state.settings = settings
-    app.include_router(admin.router)
-    app.include_router(subjects.router)
+    mount_view_proxy(
+        app,
+        upstream_port_getter=lambda: app.state.scene.port,
+        engine_getter=lambda: app.state.engine,
+    )
+    for router in (
+        admin.router,
+        subjects.router,
+        calibrations.router,
+        navigation.router,
+        sessions.router,
+    ):
+        app.include_router(router)
 
     @app.exception_handler(CoilPilotError)
     async def _coilpilot_error(request: Request, exc: CoilPilotError) -> JSONResponse:
-        status = 400 if isinstance(exc, InvalidInput) else 409
-        return JSONResponse({"detail": str(exc)}, status_code=status)
+        return JSONResponse({"detail": str(exc)}, status_code=_status_of(exc))
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:

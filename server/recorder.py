@@ -78,7 +78,7 @@ class Recorder:
         self._thread: threading.Thread | None = None
         self._next_seq = 0
         self._treatment: int | None = None
-        self._pending: list[np.ndarray] = []
+        self._pending: list[tuple[int, np.ndarray]] = []  # (treatment id, rows)
         self._rows_read = self._rows_written = self._lost = self._errors = 0
 
     # ------------------------------------------------------------------ lifecycle
@@ -138,7 +138,7 @@ class Recorder:
             try:
                 self._drain()
                 with self._lock:
-                    pending = sum(len(part) for part in self._pending)
+                    pending = sum(len(part) for _, part in self._pending)
                     due = time.monotonic() - last_flush >= self._max_latency_s
                     if pending >= self._chunk_rows or due:
                         self._flush_locked()
@@ -171,25 +171,30 @@ class Recorder:
         self._next_seq = read.next_seq
         self._rows_read += len(read.rows)
         if self._treatment is not None and len(read.rows):
-            self._pending.append(read.rows)
+            self._pending.append((self._treatment, read.rows))
 
     def _flush_locked(self) -> None:
-        if not self._pending or self._treatment is None:
-            self._pending.clear()
-            return
-        rows = np.concatenate(self._pending)
+        """Write the pending rows, each to the session it was read for; rows whose write
+        failed stay pending (with their session) and are retried, even after :meth:`end`."""
+        kept: list[tuple[int, np.ndarray]] = []
+        for treatment_id in dict.fromkeys(t for t, _ in self._pending):
+            rows = np.concatenate([part for t, part in self._pending if t == treatment_id])
+            if not self._write(treatment_id, rows):
+                kept.append((treatment_id, rows))
+        self._pending = kept
+
+    def _write(self, treatment_id: int, rows: np.ndarray) -> bool:
         # A gap (rows lost in the ring) splits chunks: each chunk is consecutive.
         breaks = np.flatnonzero(np.diff(rows["seq"]) != 1) + 1
         try:
             with Session(self._engine) as db:
                 for part in np.split(rows, breaks):
                     for start in range(0, len(part), self._chunk_rows):
-                        write_chunk(db, self._treatment, part[start : start + self._chunk_rows])
+                        write_chunk(db, treatment_id, part[start : start + self._chunk_rows])
                 db.commit()
         except Exception:
             self._errors += 1
             _log.exception("recorder: writing %d rows failed; kept for the next try", len(rows))
-            self._pending = [rows]
-            return
+            return False
         self._rows_written += len(rows)
-        self._pending.clear()
+        return True

@@ -37,6 +37,8 @@ class Settings(BaseSettings):
         worker_ready_timeout_s: how long to wait for the controller worker to start [s].
         admin_password: the first administrator's password (used only when the database has
             no user; otherwise one is generated and printed once). Never logged.
+        installation_file: the site's installation TOML (coil, marker and stylus geometry,
+            docs/installation.md); required with a real robot, optional on the twin.
     """
 
     model_config = SettingsConfigDict(env_prefix="COILPILOT_", extra="ignore")
@@ -51,6 +53,7 @@ class Settings(BaseSettings):
     live_rate_hz: float = Field(default=30.0, ge=1.0, le=60.0)
     worker_ready_timeout_s: float = Field(default=60.0, gt=0.0, le=600.0)
     admin_password: SecretStr | None = None
+    installation_file: Path | None = None
 
     @field_validator("robot")
     @classmethod

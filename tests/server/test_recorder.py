@@ -55,3 +55,53 @@ def test_every_row_of_a_session_is_stored_and_none_outside_it(tmp_path: Path):
     np.testing.assert_array_equal(rows["seq"], np.arange(first, end))
     assert np.all(np.diff(rows["t_s"]) > 0)
     engine.dispose()
+
+
+def test_rows_whose_write_failed_at_the_end_of_a_session_are_written_later_to_it(
+    tmp_path: Path, monkeypatch
+):
+    """A database error while a session ends keeps its rows, tagged with that session, and
+    the next flush writes them there (nothing dropped, nothing written to another session)."""
+    url = f"sqlite:///{tmp_path / 'rec.db'}"
+    migrate(url)
+    engine = make_engine(url)
+    with Session(engine) as db:
+        user = User(name="op", role="operator")
+        db.add(user)
+        db.commit()
+        subject = Subject(code="S01", created_by=user.id)
+        db.add(subject)
+        db.commit()
+        treatment = TreatmentSession(subject_id=subject.id, operator_id=user.id)
+        db.add(treatment)
+        db.commit()
+        treatment_id = treatment.id
+    link = WorkerLink(backends.factory(backends.BackendSpec(paced=True)))
+    link.start()
+    recorder = Recorder(engine, link, interval_s=0.05, chunk_rows=100, max_latency_s=60.0)
+    import server.recorder as recorder_module
+
+    real_write = recorder_module.write_chunk
+    failures = {"left": 1}
+
+    def flaky(db, tid, rows):
+        if failures["left"]:
+            failures["left"] -= 1
+            raise OSError("disk I/O error (injected)")
+        return real_write(db, tid, rows)
+
+    try:
+        recorder.start()
+        first = recorder.begin(treatment_id)
+        time.sleep(0.5)
+        monkeypatch.setattr(recorder_module, "write_chunk", flaky)
+        end = recorder.end()  # this flush fails
+        assert recorder.stats.errors == 1
+        time.sleep(0.3)
+    finally:
+        recorder.stop()  # the final flush writes the kept rows
+        link.close()
+    with Session(engine) as db:
+        assert stored_rows(db, treatment_id) == end - first
+        assert sequence_gaps(db, treatment_id) == []
+    engine.dispose()

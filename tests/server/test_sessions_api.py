@@ -1,0 +1,210 @@
+"""A treatment session through the REST API on the paced twin: calibrate (single sample),
+register, target, plan, confirm, reach contact, finish; every telemetry row of the session
+recorded; the control lock and the roles enforced; errors are 404/409 with their reasons."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlmodel import Session, select
+from support.net import free_port
+
+from server.app import create_app
+from server.db.events import verify_chain
+from server.db.models import EventLog
+from server.db.telemetry import sequence_gaps, stored_rows
+from server.settings import load_settings
+from sim.twin import Twin, TwinParams
+
+ADMIN_PASSWORD = "the admin's long password"
+
+
+@pytest.fixture(scope="module")
+def client(tmp_path_factory: pytest.TempPathFactory):
+    settings = load_settings(
+        data_dir=Path(tmp_path_factory.mktemp("console")),
+        viser_port=free_port(),
+        admin_password=ADMIN_PASSWORD,
+    )
+    with TestClient(create_app(settings)) as test_client:
+        yield test_client
+
+
+def _login(client: TestClient, name: str, password: str) -> dict[str, str]:
+    token = client.post("/api/v1/auth/login", json={"name": name, "password": password})
+    return {"Authorization": f"Bearer {token.json()['token']}"}
+
+
+@pytest.fixture(scope="module")
+def users(client):
+    admin = _login(client, "admin", ADMIN_PASSWORD)
+    headers = {"admin": admin}
+    for name, role in (
+        ("op", "operator"),
+        ("op2", "operator"),
+        ("rev", "reviewer"),
+        ("ris", "integration"),
+    ):
+        password = f"{name} password long"
+        made = client.post(
+            "/api/v1/users", json={"name": name, "role": role, "password": password}, headers=admin
+        )
+        assert made.status_code == 201, made.text
+        headers[name if name == "op2" else role] = _login(client, name, password)
+    return headers
+
+
+def _ok(response: Any, code: int = 200) -> Any:
+    assert response.status_code == code, response.text
+    return response.json()
+
+
+def _wait_state(client: TestClient, headers, session_id: int, states: set[str], timeout_s: float):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        _ok(client.post("/api/v1/control/heartbeat", headers=headers))
+        state = _ok(client.get(f"/api/v1/sessions/{session_id}", headers=headers))["state"]
+        if state in states:
+            return state
+        time.sleep(0.2)
+    raise AssertionError(f"session {session_id} did not reach {states} in {timeout_s} s")
+
+
+@pytest.fixture(scope="module")
+def prepared(client, users):
+    """Subject, accepted single-sample calibration, registration, confirmed F3 target."""
+    op = users["operator"]
+    subject = _ok(client.post("/api/v1/subjects", json={"code": "S-1"}, headers=op), 201)
+    deadline = time.monotonic() + 10.0
+    while True:  # the robot must be at rest for 0.5 s with the coil marker seen
+        response = client.post("/api/v1/calibrations/single-sample", headers=op)
+        if response.status_code == 201 or time.monotonic() > deadline:
+            break
+        time.sleep(0.2)
+    calibration = _ok(response, 201)
+    assert calibration["status"] == "pending"
+    accepted = _ok(client.post(f"/api/v1/calibrations/{calibration['id']}/accept", headers=op))
+    assert accepted["status"] == "accepted" and accepted["valid_until"]
+    truth = Twin(TwinParams()).landmarks_in_head_marker()
+    registration = _ok(
+        client.post(
+            "/api/v1/registrations",
+            json={
+                "subject_id": subject["id"],
+                "landmarks": {name: point.tolist() for name, point in truth.items()},
+            },
+            headers=op,
+        ),
+        201,
+    )
+    assert 0 <= registration["fre_m"] < 0.005
+    target = _ok(
+        client.post(
+            "/api/v1/targets",
+            json={"registration_id": registration["id"], "method": "10-20", "position": "F3"},
+            headers=op,
+        ),
+        201,
+    )
+    assert target["confirmed"]
+    return {
+        "subject": subject["id"],
+        "calibration": calibration["id"],
+        "registration": registration["id"],
+        "target": target["id"],
+    }
+
+
+def test_a_session_is_planned_confirmed_reaches_contact_and_finishes_recorded(
+    client, users, prepared
+):
+    op = users["operator"]
+    session = _ok(
+        client.post(
+            "/api/v1/sessions",
+            json={
+                "subject_id": prepared["subject"],
+                "calibration_id": prepared["calibration"],
+                "registration_id": prepared["registration"],
+                "target_id": prepared["target"],
+            },
+            headers=op,
+        ),
+        201,
+    )
+    sid = session["id"]
+    refused = client.post(f"/api/v1/sessions/{sid}/plan", headers=op)
+    assert refused.status_code == 409 and "control lock" in refused.json()["detail"]
+    _ok(client.post("/api/v1/control/lock", headers=op))
+    taken = client.post("/api/v1/control/lock", headers=users["op2"])
+    assert taken.status_code == 409 and "held by op" in taken.json()["detail"]
+    preview = _ok(client.post(f"/api/v1/sessions/{sid}/plan", headers=op))
+    assert preview["plan_id"] >= 1 and preview["duration_s"] > 0
+    stale = client.post(f"/api/v1/sessions/{sid}/confirm", json={"plan_id": 999}, headers=op)
+    assert stale.status_code == 409
+    _ok(
+        client.post(
+            f"/api/v1/sessions/{sid}/confirm", json={"plan_id": preview["plan_id"]}, headers=op
+        )
+    )
+    assert _wait_state(client, op, sid, {"in_contact", "fault", "done"}, 60.0) == "in_contact"
+    time.sleep(1.0)
+    _ok(client.post(f"/api/v1/sessions/{sid}/finish", headers=op))
+    assert _wait_state(client, op, sid, {"done", "fault"}, 30.0) == "done"
+    deadline = time.monotonic() + 5.0
+    while (row := _ok(client.get(f"/api/v1/sessions/{sid}", headers=op)))["outcome"] is None:
+        assert time.monotonic() < deadline, row
+        time.sleep(0.1)
+    assert row["outcome"] == "completed" and row["ended_at"] and not row["active"]
+    states = [entry["state"] for entry in row["state_history"]]
+    assert {"approaching", "zeroing", "in_contact", "retracting", "done"} <= set(states)
+    engine = client.app.state.engine
+    with Session(engine) as db:
+        assert sequence_gaps(db, sid) == []
+        assert stored_rows(db, sid) == row["last_seq"] - row["first_seq"] + 1
+        kinds = {e.kind for e in db.exec(select(EventLog).where(EventLog.treatment_id == sid))}
+        assert {"session.plan_requested", "session.confirmed", "session.state"} <= kinds
+        assert verify_chain(db).ok
+    again = client.post(f"/api/v1/sessions/{sid}/plan", headers=op)
+    assert again.status_code == 409 and "ended" in again.json()["detail"]
+    _ok(client.delete("/api/v1/control/lock", headers=op))
+
+
+def test_motion_commands_are_refused_to_reviewers_and_integrations(client, users, prepared):
+    made = _ok(
+        client.post(
+            "/api/v1/sessions",
+            json={"subject_id": prepared["subject"]},
+            headers=users["integration"],
+        ),
+        201,
+    )
+    for role in ("reviewer", "integration"):
+        for path in (
+            f"/api/v1/sessions/{made['id']}/plan",
+            f"/api/v1/sessions/{made['id']}/confirm",
+            "/api/v1/control/lock",
+            "/api/v1/control/stop",
+            "/api/v1/calibrations/single-sample",
+        ):
+            response = client.post(path, json={"plan_id": 1}, headers=users[role])
+            assert response.status_code == 403, (role, path, response.text)
+
+
+def test_unknown_records_are_404_and_incomplete_sessions_say_what_is_missing(client, users):
+    op = users["operator"]
+    assert client.get("/api/v1/sessions/9999", headers=op).status_code == 404
+    missing = client.post("/api/v1/sessions", json={"subject_id": 1, "target_id": 4242}, headers=op)
+    assert missing.status_code == 404 and "4242" in missing.json()["detail"]
+    bare = _ok(client.post("/api/v1/sessions", json={"subject_id": 1}, headers=op), 201)
+    _ok(client.post("/api/v1/control/lock", headers=op))
+    refused = client.post(f"/api/v1/sessions/{bare['id']}/plan", headers=op)
+    assert refused.status_code == 409
+    assert "calibration_id, registration_id, target_id" in refused.json()["detail"]
+    not_active = client.post(f"/api/v1/sessions/{bare['id']}/hold", headers=op)
+    assert not_active.status_code == 409 and "not on the robot" in not_active.json()["detail"]
+    _ok(client.delete("/api/v1/control/lock", headers=op))
