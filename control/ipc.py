@@ -11,6 +11,7 @@ A command is one of:
   :class:`~control.controller.Setup` (the worker applies Calibrated / Registered /
   TargetSet for the ids that changed);
 * :class:`RequestPlan`: plan from the robot's present pose and show it as a preview;
+* :class:`Digitize`: read the stylus tip on a landmark (answered by a DIGITIZED event);
 * :class:`Shutdown`: make the robot safe and end the process.
 
 Events come out through a queue as :class:`WorkerEvent`: the ready handshake, session state
@@ -26,6 +27,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from control import session
+from control.arrays import as_vec3, float_field
 from control.controller import ControllerParams, Setup
 from control.errors import InvalidInput
 
@@ -81,6 +83,54 @@ class RequestPlan:
     start_in_contact: bool = False
 
 
+DIGITIZE_POINTS = ("nasion", "lpa", "rpa", "forehead", "inion", "vertex", "scalp")
+"""What :class:`Digitize` may name: the landmarks of control.landmarks, or a scalp point."""
+
+
+@dataclass(frozen=True)
+class Digitize:
+    """Read the stylus tip on a landmark in the head-marker frame (no robot motion).
+
+    The worker combines ``frames`` consecutive new tracker frames in which the stylus and the
+    headband are both seen (the per-axis median; the spread is the largest distance of a frame's
+    tip from it) and answers with a DIGITIZED event naming ``request_id``. On the twin the
+    simulated assistant first puts the stylus on the point (control.tracker.protocol
+    StylusGuide).
+
+    Attributes:
+        request_id: named by the DIGITIZED event.
+        point: one of :data:`DIGITIZE_POINTS`.
+        tip_stylus: (3,) the stylus tip in the stylus tool frame [m] (its calibration).
+        stylus_tool, head_tool: the tracker's tool names.
+        frames: frames combined, 1-120.
+        timeout_s: give up after this long [s] (0, 30].
+        max_spread_m: a larger spread means the stylus moved: refused [m] (0, 0.01].
+    """
+
+    request_id: int
+    point: str
+    tip_stylus: tuple[float, float, float]
+    stylus_tool: str = "stylus"
+    head_tool: str = "head"
+    frames: int = 10
+    timeout_s: float = 5.0
+    max_spread_m: float = 0.002
+
+    def __post_init__(self) -> None:
+        if self.point not in DIGITIZE_POINTS:
+            raise InvalidInput(
+                f"Digitize.point must be one of {', '.join(DIGITIZE_POINTS)}, got {self.point!r}"
+            )
+        tip = as_vec3(self.tip_stylus, "Digitize.tip_stylus")
+        object.__setattr__(self, "tip_stylus", (float(tip[0]), float(tip[1]), float(tip[2])))
+        if isinstance(self.frames, bool) or not isinstance(self.frames, int):
+            raise InvalidInput(f"Digitize.frames must be an int, got {self.frames!r}")
+        if not 1 <= self.frames <= 120:
+            raise InvalidInput(f"Digitize.frames must be in [1, 120], got {self.frames}")
+        float_field(self, "timeout_s", low=0.0, high=30.0, low_open=True)
+        float_field(self, "max_spread_m", low=0.0, high=0.01, low_open=True)
+
+
 @dataclass(frozen=True)
 class Shutdown:
     """Make the robot safe and end the worker."""
@@ -88,7 +138,7 @@ class Shutdown:
     reason: str = "shutdown requested"
 
 
-Command = Prepare | RequestPlan | Shutdown | session.Event
+Command = Prepare | RequestPlan | Digitize | Shutdown | session.Event
 
 
 @dataclass(frozen=True)
@@ -120,6 +170,9 @@ class EventKind(enum.StrEnum):
     """The server's heartbeat is older than its timeout: the robot was stopped."""
     ERROR = "error"
     """Something failed in the worker (the message says what); the robot was made safe."""
+    DIGITIZED = "digitized"
+    """The answer to a Digitize: ``data`` has request_id, point, ok, position_marker (3,)
+    [m], spread_m, frames, error."""
     EXIT = "exit"
     """The loop ended and the robot was made safe; the last event of a worker."""
 

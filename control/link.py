@@ -26,6 +26,7 @@ import queue
 import threading
 import time
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from multiprocessing.context import SpawnProcess
 from typing import Any
@@ -330,14 +331,25 @@ class WorkerLink:
             return found, self._event_seq
 
     def wait_for(
-        self, kind: EventKind, timeout_s: float, since: int = 0, text: str | None = None
+        self,
+        kind: EventKind,
+        timeout_s: float,
+        since: int = 0,
+        text: str | None = None,
+        data: Mapping[str, Any] | None = None,
     ) -> WorkerEvent | None:
         """The first event of ``kind`` numbered ``since`` or later (whose message contains
-        ``text``, if given), waiting up to ``timeout_s``; None if none came."""
+        ``text`` and whose data has the items of ``data``, if given), waiting up to
+        ``timeout_s``; None if none came."""
         deadline = time.monotonic() + timeout_s
+        wanted = dict(data or {})
         while True:
             for _, event in self.events_since(since)[0]:
-                if event.kind is kind and (text is None or text in event.message):
+                if (
+                    event.kind is kind
+                    and (text is None or text in event.message)
+                    and all(event.data.get(key) == value for key, value in wanted.items())
+                ):
                     return event
             if time.monotonic() >= deadline:
                 return None

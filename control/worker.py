@@ -49,6 +49,7 @@ from control.execute import send_all
 from control.frames import matrix_to_ur_pose, quat_from_matrix, transform_point
 from control.ipc import (
     OPERATOR_EVENTS,
+    Digitize,
     Envelope,
     EventKind,
     Prepare,
@@ -61,7 +62,13 @@ from control.loop import make_safe
 from control.robot.protocol import CONTROL_PERIOD_S, Robot
 from control.safety import Reaction
 from control.telemetry import Flag, TelemetryRing
-from control.tracker.protocol import ToolStatus, Tracker, TrackerFrame
+from control.tracker.protocol import (
+    StylusGuide,
+    ToolStatus,
+    Tracker,
+    TrackerFrame,
+    stylus_tip_in,
+)
 
 _log = logging.getLogger(__name__)
 
@@ -150,6 +157,16 @@ class WorkerConfig:
             )
 
 
+@dataclass
+class _Digitizing:
+    """A Digitize in progress: the tips read so far (head-marker frame) [m]."""
+
+    command: Digitize
+    deadline_s: float
+    last_frame: int
+    tips: list[FloatArray] = field(default_factory=list)
+
+
 class _Stopping(Exception):
     """Raised inside a cycle to end the loop after the cycle's bookkeeping."""
 
@@ -191,6 +208,7 @@ class Worker:
         self._head: tuple[np.ndarray, bool] = _NO_MARKER
         self._wall_prev: float | None = None
         self._mono = math.nan
+        self._digitizing: _Digitizing | None = None
 
     # ------------------------------------------------------------------ events
 
@@ -233,6 +251,8 @@ class Worker:
         try:
             measurement = self._measure(t)
             self._take_commands(measurement)
+            if self._digitizing is not None:
+                self._digitize_step(t)
             self._check_server(measurement)
             self._check_robot(measurement)
             tick = session.tick(self.session, t)
@@ -305,12 +325,14 @@ class Worker:
             self._prepare(command)
         elif isinstance(command, RequestPlan):
             self._plan(command, measurement)
+        elif isinstance(command, Digitize):
+            self._digitize_start(command)
         elif isinstance(command, OPERATOR_EVENTS):
             self._operator(command, measurement)
         else:
             raise InvalidInput(
                 f"unknown command {type(command).__name__}; allowed: Prepare, RequestPlan, "
-                f"Shutdown, {', '.join(k.__name__ for k in OPERATOR_EVENTS)}"
+                f"Digitize, Shutdown, {', '.join(k.__name__ for k in OPERATOR_EVENTS)}"
             )
 
     def _prepare(self, command: Prepare) -> None:
@@ -397,6 +419,81 @@ class Worker:
             self._send_step(ctl.stop(state, self._params, s.cause or "stopped"))
         elif s.state in session.SETUP_STATES | {session.SessionState.DONE}:
             self._state = None if state.phase in (ctl.Phase.DONE, ctl.Phase.FAULT) else state
+
+    # ------------------------------------------------------------------ digitizing
+
+    def _digitize_start(self, command: Digitize) -> None:
+        if self._digitizing is not None:
+            raise InvalidInput(
+                f"already digitizing {self._digitizing.command.point}: wait for its answer"
+            )
+        if isinstance(self.tracker, StylusGuide):
+            self.tracker.guide_stylus(command.point)
+        frame = self._reading[2]
+        # The next frame may have been measured before the stylus was put there (the
+        # tracker's latency is about one frame): only frames after it count.
+        self._digitizing = _Digitizing(
+            command, self._t + command.timeout_s, -1 if frame is None else frame.frame_number + 1
+        )
+
+    def _digitize_step(self, t: float) -> None:
+        """Take this cycle's frame if it is new and shows the stylus and the headband; answer
+        once enough are in, or the time is up."""
+        job = self._digitizing
+        if job is None:
+            return
+        command, frame = job.command, self._reading[2]
+        if frame is not None and frame.frame_number > job.last_frame:
+            job.last_frame = frame.frame_number
+            tools = frame.tools
+            stylus, head = tools.get(command.stylus_tool), tools.get(command.head_tool)
+            if stylus is not None and head is not None and stylus.visible and head.visible:
+                tip = np.array(command.tip_stylus)
+                job.tips.append(stylus_tip_in(frame, command.stylus_tool, command.head_tool, tip))
+        if len(job.tips) >= command.frames:
+            tips = np.array(job.tips)
+            median = np.median(tips, axis=0)
+            spread = float(np.max(np.linalg.norm(tips - median, axis=1)))
+            if spread > command.max_spread_m:
+                self._digitized(
+                    job,
+                    f"the stylus moved while digitizing {command.point}: spread "
+                    f"{spread * 1e3:.2f} mm (limit {command.max_spread_m * 1e3:g} mm); hold it "
+                    "still on the point and try again",
+                    spread_m=spread,
+                )
+            else:
+                self._digitized(job, None, position=median, spread_m=spread)
+        elif t > job.deadline_s:
+            self._digitized(
+                job,
+                f"digitizing {command.point}: {len(job.tips)} of {command.frames} frames showed "
+                f"both the stylus ({command.stylus_tool}) and the headband ({command.head_tool}) "
+                f"within {command.timeout_s:g} s; make both visible to the camera",
+            )
+
+    def _digitized(
+        self,
+        job: _Digitizing,
+        error: str | None,
+        position: np.ndarray | None = None,
+        spread_m: float | None = None,
+    ) -> None:
+        self._digitizing = None
+        if isinstance(self.tracker, StylusGuide):
+            self.tracker.release_stylus()
+        command = job.command
+        self.emit(
+            EventKind.DIGITIZED,
+            error or f"digitized {command.point}",
+            request_id=command.request_id,
+            point=command.point,
+            ok=error is None,
+            error=error,
+            position_marker=None if position is None else [float(v) for v in position],
+            spread_m=spread_m,
+            frames=len(job.tips),
+        )
 
     # ------------------------------------------------------------------ supervision
 

@@ -25,7 +25,7 @@ from control.robot.protocol import Robot
 from control.tracker.protocol import Tracker
 from control.worker import BackendFactory
 from sim.faults import TwinFaults, install, with_faults
-from sim.twin import Twin, TwinParams
+from sim.twin import GuidedTracker, Twin, TwinParams
 
 _HOST = re.compile(r"^[A-Za-z0-9](?:[A-Za-z0-9.\-]{0,251}[A-Za-z0-9])?$")
 
@@ -161,7 +161,8 @@ def _tracker(spec: BackendSpec, twin: Twin | None) -> Tracker:
     if choice.kind == "twin":
         if twin is None:  # BackendSpec refuses this; kept for a spec built by hand
             raise InvalidInput("tracker twin needs robot twin")
-        return twin.tracker if spec.faults is None else install(twin, spec.faults)
+        tracker = twin.tracker if spec.faults is None else install(twin, spec.faults)
+        return GuidedTracker(tracker, twin)
     if choice.kind == "openigtlink":
         from control.tracker.openigtlink import (  # noqa: PLC0415
             OpenIGTLinkConfig,

@@ -26,7 +26,7 @@ import numpy as np
 from control import frames
 from control.arrays import FloatArray, Transform, Vec3
 from control.errors import InvalidInput
-from control.tracker.protocol import TrackerFrame
+from control.tracker.protocol import Tracker, TrackerFrame
 from sim import model
 from sim.model_params import HeadParams, TwinModelParams
 from sim.polaris import PolarisEmulator, PolarisParams
@@ -139,6 +139,8 @@ class Twin:
         self._stage_rest = self.data.ctrl[handles.stage_ctrl].copy()
         self._stage_profile: StageProfile | None = None
         self._T_cam_stylus: Transform | None = None
+        # Its own stream: drawing from ``rng`` would shift every later tracker and F/T draw.
+        self._stylus_rng = np.random.default_rng([params.seed, 0x57])
         self.robot.add_physics_listener(self._on_physics_step)
         self._on_physics_step(float(self.data.time), self.data)
 
@@ -214,6 +216,31 @@ class Twin:
             self._T_cam_stylus = None
         raise InvalidInput(f"no tracker frame with the stylus within {max_periods} periods")
 
+    def hold_stylus(self, point: str) -> None:
+        """Put the stylus tip on the true landmark ``point`` (``"scalp"``: a random point of the
+        upper scalp) within the FLE, and hold it there (camera frame) until
+        :meth:`release_stylus`; the tracker measures it from its next frame on.
+
+        Raises:
+            InvalidInput: an unknown point (the message lists the names).
+        """
+        geometry = self.params.scene.head.geometry
+        truth = geometry.landmarks_head()
+        if point == "scalp":
+            point_head = geometry.scalp_points_head(self._stylus_rng, 1)[0]
+        elif point in truth:
+            point_head = truth[point]
+        else:
+            names = ", ".join([*truth, "scalp"])
+            raise InvalidInput(f"unknown point {point!r} to digitize; allowed: {names}")
+        T_cam_head = self.T_cam_base @ self.T_base_head()
+        placement = self.tracker.place_stylus(frames.transform_point(T_cam_head, point_head))
+        self._T_cam_stylus = placement.T_cam_stylus
+
+    def release_stylus(self) -> None:
+        """Take the stylus out of view."""
+        self._T_cam_stylus = None
+
     def stage_offset(self) -> Vec3:
         """The head stage's commanded offset (3,) [m] from its rest position, base axes."""
         offset: Vec3 = self.data.ctrl[self.handles.stage_ctrl] - self._stage_rest
@@ -236,3 +263,32 @@ class Twin:
             if self._T_cam_stylus is not None:
                 truth["stylus"] = self._T_cam_stylus
         self.tracker.advance(t, truth)
+
+
+class GuidedTracker:
+    """The twin's tracker with the simulated assistant's hand (control.tracker.protocol
+    StylusGuide): ``tracker`` (the Polaris emulation, or it with faults) plus ``twin`` to place
+    the stylus."""
+
+    def __init__(self, tracker: Tracker, twin: Twin) -> None:
+        self._tracker, self._twin = tracker, twin
+
+    def tool_names(self) -> tuple[str, ...]:
+        """The tracker's tools."""
+        return self._tracker.tool_names()
+
+    def latest_frame(self) -> TrackerFrame | None:
+        """The tracker's newest frame."""
+        return self._tracker.latest_frame()
+
+    def close(self) -> None:
+        """Close the tracker."""
+        self._tracker.close()
+
+    def guide_stylus(self, point: str) -> None:
+        """Hold the stylus on ``point`` (Twin.hold_stylus)."""
+        self._twin.hold_stylus(point)
+
+    def release_stylus(self) -> None:
+        """Take the stylus away."""
+        self._twin.release_stylus()

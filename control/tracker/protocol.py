@@ -118,6 +118,29 @@ class Tracker(Protocol):
         ...
 
 
+@runtime_checkable
+class StylusGuide(Protocol):
+    """Simulators only: a simulated assistant's hand that puts the stylus tip on a named point.
+
+    With real hardware the operator holds the stylus on the landmark and the console only
+    reads frames; a tracker that also implements this Protocol (the twin's) is asked to place
+    the stylus first, so that digitizing works the same way on the twin.
+    """
+
+    def guide_stylus(self, point: str) -> None:
+        """Hold the stylus tip on ``point`` (a landmark name, or ``"scalp"``: anywhere on the
+        upper scalp) until :meth:`release_stylus`.
+
+        Raises:
+            InvalidInput: an unknown point name.
+        """
+        ...
+
+    def release_stylus(self) -> None:
+        """Take the stylus away (out of view)."""
+        ...
+
+
 def stylus_tip_in(frame: TrackerFrame, stylus: str, reference: str, tip_stylus: Vec3) -> Vec3:
     """The stylus tip (3,) [m] in the frame of the ``reference`` tool (the headband marker).
 

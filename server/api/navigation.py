@@ -4,6 +4,8 @@
   (nasion, lpa, rpa, forehead required; inion, vertex optional), scalp points, the head-model
   method; the server fits the head (control.navigation), and stores the head frame, the
   FRE (the RMS radial residual of the fit) and the predicted TRE at F3 for the given FLE.
+* ``POST /api/v1/registrations/digitize`` (admin, operator): the stylus tip on one point, read
+  by the worker from the tracker (on the twin, a simulated hand holds the stylus there).
 * ``GET /api/v1/registrations`` (``subject_id`` filters), ``GET /api/v1/registrations/{id}``.
 * ``POST /api/v1/targets`` (admin, operator, integration): a 10-20 position, Beam F3 (the
   subject's tape measures, or measured on the fitted head), or a manual point; a target made by
@@ -16,6 +18,7 @@ Every change goes to the hash-chained event log with the user.
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Annotated, Any, Literal
 
@@ -24,15 +27,17 @@ from fastapi import APIRouter, Depends, Query, Request, status
 from pydantic import BaseModel, Field, field_validator
 from sqlmodel import Session, col, select
 
-from control import navigation
+from control import ipc, navigation
 from control.errors import InvalidInput
 from control.landmarks import Landmarks
+from control.link import WorkerLink
 from control.registration import predicted_tre
 from control.tentwenty import TEN_TWENTY_NAMES
 from server.auth import CurrentPrincipal, Principal, require
 from server.db.events import append_event
 from server.db.models import Registration, Role, Subject, Target, TargetMethod, utc_now
-from server.treatments import NotFound, head_model_of
+from server.installation import Installation
+from server.treatments import Conflict, NotFound, head_model_of
 
 router = APIRouter(prefix="/api/v1", tags=["navigation"])
 Operator = Annotated[Principal, Depends(require([Role.ADMIN, Role.OPERATOR]))]
@@ -40,6 +45,7 @@ Writer = Annotated[Principal, Depends(require([Role.ADMIN, Role.OPERATOR, Role.I
 
 POINT_LIMIT_M = 5.0
 """Coordinates in the head-marker frame beyond this [m] cannot be a head: refused."""
+_DIGITIZE_IDS = itertools.count(1)
 REQUIRED = ("nasion", "lpa", "rpa", "forehead")
 OPTIONAL = ("inion", "vertex")
 
@@ -162,6 +168,59 @@ def create_registration(body: NewRegistration, request: Request, user: Operator)
         db.commit()
         db.refresh(row)
         return registration_view(row)
+
+
+class DigitizeRequest(BaseModel):
+    """A landmark (or a scalp point) to read with the stylus."""
+
+    point: Literal["nasion", "lpa", "rpa", "forehead", "inion", "vertex", "scalp"] = Field(
+        examples=["nasion"]
+    )
+    frames: int = Field(default=10, ge=1, le=120, description="tracker frames combined")
+
+
+DIGITIZE_TIMEOUT_S = 5.0
+
+
+@router.post("/registrations/digitize")
+def digitize(body: DigitizeRequest, request: Request, user: Operator) -> dict[str, Any]:
+    """Read the stylus tip on a point in the head-marker frame [m] (the robot does not move).
+
+    Hold the stylus still on the point; the worker combines ``frames`` tracker frames showing
+    both the stylus and the headband (409 with the reason when the tools are not seen or the
+    stylus moved). Collect the points, then ``POST /api/v1/registrations``.
+    """
+    link: WorkerLink = request.app.state.link
+    where: Installation = request.app.state.installation
+    request_id = next(_DIGITIZE_IDS)
+    since = link.events_since(0)[1]
+    link.request(
+        ipc.Digitize(
+            request_id,
+            body.point,
+            (float(where.tip_stylus[0]), float(where.tip_stylus[1]), float(where.tip_stylus[2])),
+            stylus_tool=where.stylus_tool,
+            head_tool=where.head_tool,
+            frames=body.frames,
+            timeout_s=DIGITIZE_TIMEOUT_S,
+        )
+    )
+    event = link.wait_for(
+        ipc.EventKind.DIGITIZED,
+        DIGITIZE_TIMEOUT_S + 2.0,
+        since=since,
+        data={"request_id": request_id},
+    )
+    if event is None:
+        raise Conflict(f"the worker did not answer the digitization of {body.point}")
+    if not event.data.get("ok"):
+        raise Conflict(str(event.data.get("error") or event.message))
+    return {
+        "point": body.point,
+        "position_marker": event.data["position_marker"],
+        "spread_m": event.data["spread_m"],
+        "frames": event.data["frames"],
+    }
 
 
 @router.get("/registrations")

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from sqlmodel import Session, select
@@ -90,13 +91,23 @@ def prepared(client, users):
     accepted = _ok(client.post(f"/api/v1/calibrations/{calibration['id']}/accept", headers=op))
     assert accepted["status"] == "accepted" and accepted["valid_until"]
     truth = Twin(TwinParams()).landmarks_in_head_marker()
+    landmarks = {}
+    for name in truth:
+        read = _ok(client.post("/api/v1/registrations/digitize", json={"point": name}, headers=op))
+        landmarks[name] = read["position_marker"]
+        # the stylus's FLE (0.5 mm RMS) plus the tracker's noise, well inside 3 mm
+        assert np.linalg.norm(np.array(landmarks[name]) - truth[name]) < 0.003, name
+        assert 0 <= read["spread_m"] < 0.002 and read["frames"] == 10
+    scalp = [
+        _ok(client.post("/api/v1/registrations/digitize", json={"point": "scalp"}, headers=op))[
+            "position_marker"
+        ]
+        for _ in range(6)
+    ]
     registration = _ok(
         client.post(
             "/api/v1/registrations",
-            json={
-                "subject_id": subject["id"],
-                "landmarks": {name: point.tolist() for name, point in truth.items()},
-            },
+            json={"subject_id": subject["id"], "landmarks": landmarks, "scalp_points": scalp},
             headers=op,
         ),
         201,
@@ -193,6 +204,17 @@ def test_motion_commands_are_refused_to_reviewers_and_integrations(client, users
         ):
             response = client.post(path, json={"plan_id": 1}, headers=users[role])
             assert response.status_code == 403, (role, path, response.text)
+
+
+def test_digitizing_an_unknown_point_is_422_and_names_the_allowed_ones(client, users):
+    response = client.post(
+        "/api/v1/registrations/digitize", json={"point": "chin"}, headers=users["operator"]
+    )
+    assert response.status_code == 422 and "nasion" in response.text
+    refused = client.post(
+        "/api/v1/registrations/digitize", json={"point": "nasion"}, headers=users["reviewer"]
+    )
+    assert refused.status_code == 403
 
 
 def test_unknown_records_are_404_and_incomplete_sessions_say_what_is_missing(client, users):
