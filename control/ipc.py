@@ -12,6 +12,7 @@ A command is one of:
   TargetSet for the ids that changed);
 * :class:`RequestPlan`: plan from the robot's present pose and show it as a preview;
 * :class:`Digitize`: read the stylus tip on a landmark (answered by a DIGITIZED event);
+* :class:`Calibrate`: a robot-driven multi-pose calibration run (CALIBRATION events);
 * :class:`Shutdown`: make the robot safe and end the process.
 
 Events come out through a queue as :class:`WorkerEvent`: the ready handshake, session state
@@ -27,7 +28,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from control import session
-from control.arrays import as_vec3, float_field
+from control.arrays import FloatArray, Transform, as_vec3, float_field
+from control.calibration_run import CalibrationRunParams
 from control.controller import ControllerParams, Setup
 from control.errors import InvalidInput
 
@@ -132,13 +134,42 @@ class Digitize:
 
 
 @dataclass(frozen=True)
+class Calibrate:
+    """Run a robot-driven multi-pose calibration (control.calibration_run) through ``poses``.
+
+    Only in a setup state (no treatment motion); the session's Stop cancels it. Progress comes
+    as CALIBRATION events naming ``run_id``; the last one (stage done, failed or cancelled)
+    carries the samples when done. The server makes the poses (control.calibration_run
+    ``calibration_poses_ahead``) and solves the calibration from the samples, both outside the
+    500 Hz loop.
+
+    Attributes:
+        run_id: named by the CALIBRATION events.
+        poses: (n, 4, 4) TCP poses ``T_base_tool`` [m] to visit.
+        T_tool_flange: (4, 4) the flange in the tool frame (the coil's CAD).
+        params: the run's settings.
+    """
+
+    run_id: int
+    poses: FloatArray
+    T_tool_flange: Transform
+    params: CalibrationRunParams = field(default_factory=CalibrationRunParams)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.params, CalibrationRunParams):
+            raise InvalidInput(
+                f"Calibrate.params must be CalibrationRunParams, got {type(self.params).__name__}"
+            )
+
+
+@dataclass(frozen=True)
 class Shutdown:
     """Make the robot safe and end the worker."""
 
     reason: str = "shutdown requested"
 
 
-Command = Prepare | RequestPlan | Digitize | Shutdown | session.Event
+Command = Prepare | RequestPlan | Digitize | Calibrate | Shutdown | session.Event
 
 
 @dataclass(frozen=True)
@@ -170,6 +201,11 @@ class EventKind(enum.StrEnum):
     """The server's heartbeat is older than its timeout: the robot was stopped."""
     ERROR = "error"
     """Something failed in the worker (the message says what); the robot was made safe."""
+    CALIBRATION = "calibration"
+    """A calibration run's progress: ``data`` has run_id, stage, pose_index, pose_count,
+    samples_taken, skipped, spread_mm, spread_deg; the final one (stage done, failed,
+    cancelled) also cause and, when done, samples ``[{"T_base_flange", "T_cam_marker",
+    "spread_mm", "spread_deg", "pose_index"}, ...]``."""
     DIGITIZED = "digitized"
     """The answer to a Digitize: ``data`` has request_id, point, ok, position_marker (3,)
     [m], spread_m, frames, error."""

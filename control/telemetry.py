@@ -104,6 +104,8 @@ class Flag(enum.IntFlag):
     """This cycle sent a blocking command (stopL, forceModeStop, zeroFtSensor, the
     compliance settings: ≈ 8-15 ms on a UR), so the next cycle starts late by design; they
     are sent only on phase changes and stops."""
+    CALIBRATING = 2048
+    """A robot-driven calibration run moves the robot (control.calibration_run)."""
 
 
 @dataclass(frozen=True)

@@ -40,6 +40,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from control import calibration_run as calrun
 from control import controller as ctl
 from control import session
 from control.arrays import FloatArray, float_field
@@ -49,6 +50,7 @@ from control.execute import send_all
 from control.frames import matrix_to_ur_pose, quat_from_matrix, transform_point
 from control.ipc import (
     OPERATOR_EVENTS,
+    Calibrate,
     Digitize,
     Envelope,
     EventKind,
@@ -94,7 +96,7 @@ _FORCE_MODE, _BLOCKING, _SAFETY_TRIP = (
 )
 _HOLD, _IN_CONTACT = Flag.HOLD.value, Flag.IN_CONTACT.value
 _COMPENSATION_ON, _ROBOT_CAN_MOVE = Flag.COMPENSATION_ON.value, Flag.ROBOT_CAN_MOVE.value
-_SERVER_ALIVE = Flag.SERVER_ALIVE.value
+_SERVER_ALIVE, _CALIBRATING = Flag.SERVER_ALIVE.value, Flag.CALIBRATING.value
 _NO_MARKER = (np.full(7, math.nan), False)
 _NAN6 = np.full(6, math.nan)
 
@@ -209,6 +211,7 @@ class Worker:
         self._wall_prev: float | None = None
         self._mono = math.nan
         self._digitizing: _Digitizing | None = None
+        self._calibration: tuple[Calibrate, calrun.CalibrationRunState] | None = None
 
     # ------------------------------------------------------------------ events
 
@@ -259,6 +262,8 @@ class Worker:
             if tick is not self.session:
                 self._set_session(tick)
                 self._follow_session(measurement)
+            if self._calibration is not None:
+                self._calibrate_step(measurement)
             step = self._last_step if self._stepped else self._control(measurement)
             sent_at = time.perf_counter()
         finally:
@@ -321,18 +326,25 @@ class Worker:
             self._halt(f"shutdown: {command.reason}", robot=False)
             self.running = False
             raise _Stopping
+        if self._calibration is not None and not isinstance(command, OPERATOR_EVENTS):
+            raise InvalidInput(
+                f"a calibration run is moving the robot (run {self._calibration[0].run_id}): "
+                "wait for it to end or stop it"
+            )
         if isinstance(command, Prepare):
             self._prepare(command)
         elif isinstance(command, RequestPlan):
             self._plan(command, measurement)
         elif isinstance(command, Digitize):
             self._digitize_start(command)
+        elif isinstance(command, Calibrate):
+            self._calibrate_start(command, measurement)
         elif isinstance(command, OPERATOR_EVENTS):
             self._operator(command, measurement)
         else:
             raise InvalidInput(
                 f"unknown command {type(command).__name__}; allowed: Prepare, RequestPlan, "
-                f"Digitize, Shutdown, {', '.join(k.__name__ for k in OPERATOR_EVENTS)}"
+                f"Digitize, Calibrate, Shutdown, {', '.join(k.__name__ for k in OPERATOR_EVENTS)}"
             )
 
     def _prepare(self, command: Prepare) -> None:
@@ -375,6 +387,15 @@ class Worker:
         )
 
     def _operator(self, event: session.Event, measurement: ctl.Measurement | None) -> None:
+        if self._calibration is not None:
+            if not isinstance(event, session.Stop):
+                raise InvalidInput(
+                    f"a calibration run is moving the robot: {type(event).__name__} is not "
+                    "possible now; Stop cancels the run"
+                )
+            self._calibrate_end(
+                calrun.cancel_calibration_run(self._calibration[1], "stopped by the operator")
+            )
         before = self.session
         self._apply(event)
         if isinstance(event, session.Confirm):
@@ -493,6 +514,96 @@ class Worker:
             position_marker=None if position is None else [float(v) for v in position],
             spread_m=spread_m,
             frames=len(job.tips),
+        )
+
+    # ------------------------------------------------------------------ calibration run
+
+    def _calibrate_start(self, command: Calibrate, measurement: ctl.Measurement | None) -> None:
+        if self.session.state not in session.SETUP_STATES:
+            raise InvalidInput(
+                f"a calibration run needs the robot free: the session is "
+                f"{self.session.state.value} (finish or reset it first)"
+            )
+        if self._digitizing is not None:
+            raise InvalidInput("digitizing in progress: wait for its answer")
+        if measurement is None:
+            raise InvalidInput("cannot calibrate: the robot's readings are unusable")
+        if not self.robot_can_move():
+            raise InvalidInput("cannot calibrate: the robot reports it cannot move")
+        state = calrun.start_calibration_run(
+            command.poses, command.T_tool_flange, command.params, measurement
+        )
+        self._calibration = (command, state)
+        self._emit_calibration(command, calrun.calibration_progress(state), "calibration started")
+
+    def _calibrate_step(self, measurement: ctl.Measurement | None) -> None:
+        job = self._calibration
+        if job is None:
+            return
+        command, state = job
+        if measurement is None:
+            self._calibrate_end(calrun.cancel_calibration_run(state, "robot readings unusable"))
+            return
+        if self._server_lost or not self.robot_can_move():
+            why = "server heartbeat lost" if self._server_lost else "the robot cannot move"
+            self._calibrate_end(calrun.cancel_calibration_run(state, why))
+            return
+        result = calrun.calibration_step(state, measurement, command.params)
+        self._calibration = (command, result.state)
+        refused = send_all(self.robot, result.commands)
+        for line in result.events:
+            self._emit_calibration(command, result.progress, line)
+        if refused is not None:
+            make_safe(self.robot)
+            self._calibrate_end(calrun.cancel_calibration_run(result.state, refused.message))
+        elif result.state.stage in calrun.FINAL_STAGES:
+            self._calibrate_end(result, sent=True)
+
+    def _calibrate_end(self, result: calrun.CalibrationStep, *, sent: bool = False) -> None:
+        """Send the final step's stop (unless sent) and report the end with the samples."""
+        job = self._calibration
+        self._calibration = None
+        if job is None:
+            return
+        if not sent and send_all(self.robot, result.commands) is not None:
+            make_safe(self.robot)
+        state = result.state
+        extra: dict[str, Any] = {"cause": state.cause}
+        if state.stage is calrun.CalibrationStage.DONE:
+            extra["samples"] = [
+                {
+                    "pose_index": pose.pose_index,
+                    "T_base_flange": pose.sample.T_base_flange.tolist(),
+                    "T_cam_marker": pose.sample.T_cam_marker.tolist(),
+                    "spread_mm": pose.spread_mm,
+                    "spread_deg": pose.spread_deg,
+                }
+                for pose in state.results
+            ]
+        extra["skipped"] = [{"pose_index": p.pose_index, "reason": p.reason} for p in state.skipped]
+        message = state.cause or f"calibration run {job[0].run_id}: {state.stage.value}"
+        self._emit_calibration(job[0], result.progress, message, **extra)
+
+    def _emit_calibration(
+        self,
+        command: Calibrate,
+        progress: calrun.CalibrationProgress,
+        message: str,
+        **extra: Any,
+    ) -> None:
+        self.emit(
+            EventKind.CALIBRATION,
+            message,
+            run_id=command.run_id,
+            stage=progress.stage.value,
+            pose_index=progress.pose_index,
+            pose_count=progress.pose_count,
+            samples_taken=progress.samples_taken,
+            skipped_count=progress.skipped,
+            spread_mm=progress.spread_mm,
+            spread_deg=progress.spread_deg,
+            progress=progress.message,
+            **extra,
         )
 
     # ------------------------------------------------------------------ supervision
@@ -678,6 +789,8 @@ class Worker:
             flags |= _ROBOT_CAN_MOVE
         if not self._server_lost:
             flags |= _SERVER_ALIVE
+        if self._calibration is not None:
+            flags |= _CALIBRATING
         latency = nan
         if new_frame and frame is not None and step is not None and step.commands:
             # Both on the robot's clock: the twin's frames arrive on its simulated clock.

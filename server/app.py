@@ -40,7 +40,7 @@ from control.errors import CoilPilotError, InvalidInput
 from control.link import CommandRefused, LinkConfig, WorkerBusy, WorkerLink, WorkerUnavailable
 from control.session import IllegalTransition
 from server import backends, installation
-from server.api import admin, calibrations, navigation, sessions, subjects
+from server.api import admin, calibrations, navigation, review, sessions, subjects
 from server.auth import (
     LOGIN_TOKEN_LIFETIME,
     CurrentPrincipal,
@@ -48,6 +48,7 @@ from server.auth import (
     login,
     principal_for,
 )
+from server.calibration_runs import CalibrationRuns
 from server.control_lock import ControlLock, LockRequired
 from server.db.engine import make_engine, migrate
 from server.db.events import append_event
@@ -192,6 +193,9 @@ def create_app(settings: Settings) -> FastAPI:
         treatments = TreatmentRunner(engine, link, recorder, lock, app.state.installation)
         treatments.start()
         app.state.treatments = treatments
+        runs = CalibrationRuns(engine, link, app.state.installation)
+        runs.start_following()
+        app.state.calibration_runs = runs
         live = LiveBroadcaster(link, settings.live_rate_hz)
         live.start()
         app.state.live = live
@@ -208,6 +212,7 @@ def create_app(settings: Settings) -> FastAPI:
                 await scene_task
             scene.close()
             await live.stop()
+            runs.stop_following()
             treatments.stop()
             code = link.stop()
             treatments.stop()  # the worker's last events (EXIT) into the log
@@ -234,6 +239,7 @@ def create_app(settings: Settings) -> FastAPI:
         calibrations.router,
         navigation.router,
         sessions.router,
+        review.router,
     ):
         app.include_router(router)
 

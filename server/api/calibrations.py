@@ -13,8 +13,10 @@
 * ``POST /api/v1/calibrations/{id}/reject`` (admin, operator).
 * ``GET /api/v1/calibrations`` (``status`` filters), ``GET /api/v1/calibrations/{id}``.
 
-The robot-driven multi-pose calibration (the worker moves the coil through poses) comes with
-its worker command (docs/architecture.md).
+* ``POST /api/v1/calibrations/multi-pose`` (admin, operator; control lock): the robot moves the
+  coil through a shell of poses in front of the tracker (server.calibration_runs), then
+  ``GET /api/v1/calibrations/runs/{run_id}`` shows its progress and, once solved, the stored
+  pending calibration with per-pose residuals and the acceptance verdict.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from control.errors import InvalidInput
 from control.link import WorkerLink
 from control.telemetry import Flag
 from server.auth import CurrentPrincipal, Principal, require
+from server.calibration_runs import CalibrationRuns
 from server.db.events import append_event
 from server.db.models import Calibration, CalibrationStatus, Role, utc_now
 from server.installation import Installation
@@ -192,6 +195,46 @@ class ImportedCalibration(BaseModel):
     @classmethod
     def _tool_marker(cls, value: list[list[float]] | None) -> list[list[float]] | None:
         return None if value is None else _matrix(value, "T_tool_marker")
+
+
+class MultiPoseRequest(BaseModel):
+    """A robot-driven calibration from the robot's present pose (module docstring)."""
+
+    no_subject_confirmed: bool = Field(
+        description="the operator confirms that no person is in the chair or within reach "
+        "(SAFETY.md req 6: no motion toward a subject without a valid calibration)",
+        examples=[True],
+    )
+    poses: int = Field(default=15, ge=6, le=40)
+    distance_m: float = Field(
+        default=0.3, gt=0.05, le=1.0, description="shell centre ahead of the coil along its axis"
+    )
+    speed_mps: float = Field(default=0.05, gt=0.0, le=0.1, description="TCP speed cap [m/s]")
+    seed: int = Field(default=0, ge=0, le=2**31 - 1, description="seed of the pose shell")
+
+
+@router.post("/multi-pose", status_code=status.HTTP_202_ACCEPTED)
+def start_multi_pose(body: MultiPoseRequest, request: Request, user: Operator) -> dict[str, Any]:
+    """Move the coil through shell poses in front of the tracker and solve AX = ZB (needs the
+    control lock; follow it at ``GET /api/v1/calibrations/runs/{run_id}``)."""
+    if not body.no_subject_confirmed:
+        raise Conflict(
+            "confirm that no one is in the chair (no_subject_confirmed: true): the calibration "
+            "moves the robot without knowing where a head is"
+        )
+    request.app.state.control_lock.require_motion(user)
+    runs: CalibrationRuns = request.app.state.calibration_runs
+    return runs.start(
+        user, poses=body.poses, distance_m=body.distance_m, seed=body.seed, speed_mps=body.speed_mps
+    )
+
+
+@router.get("/runs/{run_id}")
+def get_run(run_id: int, request: Request, user: CurrentPrincipal) -> dict[str, Any]:
+    """A calibration run's progress (stage, pose k of n, samples, skipped poses, and the stored
+    calibration's id with per-pose residuals once solved)."""
+    runs: CalibrationRuns = request.app.state.calibration_runs
+    return runs.view(run_id)
 
 
 @router.post("/imported", status_code=status.HTTP_201_CREATED)

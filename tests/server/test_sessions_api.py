@@ -75,6 +75,51 @@ def _wait_state(client: TestClient, headers, session_id: int, states: set[str], 
     raise AssertionError(f"session {session_id} did not reach {states} in {timeout_s} s")
 
 
+def test_a_robot_driven_calibration_moves_through_poses_and_stores_a_good_calibration(
+    client, users
+):
+    op = users["operator"]
+    # A shell the twin's arm reaches from its start pose (seed 0 at 0.3 m has a pose at the
+    # elbow singularity: the run fails there, by design, on the force jump).
+    body = {
+        "no_subject_confirmed": True,
+        "poses": 8,
+        "speed_mps": 0.1,
+        "seed": 1,
+        "distance_m": 0.2,
+    }
+    refused = client.post("/api/v1/calibrations/multi-pose", json=body, headers=op)
+    assert refused.status_code == 409 and "control lock" in refused.json()["detail"]
+    unconfirmed = {**body, "no_subject_confirmed": False}
+    _ok(client.post("/api/v1/control/lock", headers=op))
+    assert (
+        client.post("/api/v1/calibrations/multi-pose", json=unconfirmed, headers=op).status_code
+        == 409
+    )
+    run = _ok(client.post("/api/v1/calibrations/multi-pose", json=body, headers=op), 202)
+    busy = client.post("/api/v1/calibrations/multi-pose", json=body, headers=op)
+    assert busy.status_code == 409 and "calibration run" in busy.json()["detail"]
+    deadline = time.monotonic() + 120.0
+    while True:
+        view = _ok(client.get(f"/api/v1/calibrations/runs/{run['run_id']}", headers=op))
+        if view["calibration_id"] is not None or view["stage"] in ("failed", "cancelled"):
+            break
+        assert time.monotonic() < deadline, view
+        time.sleep(0.5)
+    assert view["stage"] == "done", (view["cause"], view["message"])
+    assert view["samples_taken"] + view["skipped"] == 8 and view["samples_taken"] >= 6
+    calibration = _ok(client.get(f"/api/v1/calibrations/{view['calibration_id']}", headers=op))
+    assert calibration["method"] == "multi-pose" and calibration["status"] == "pending"
+    assert calibration["residuals"]["verdict"]["accepted"], calibration["residuals"]
+    truth = Twin(TwinParams())
+    T_base_cam = np.array(calibration["matrices"]["T_base_cam"])
+    # the camera's pose itself is 2.4 m away: compare where it maps the head, as a user would
+    x_head_cam = truth.T_cam_base @ truth.T_base_head()[:, 3]
+    error = np.linalg.norm(T_base_cam @ x_head_cam - truth.T_base_head()[:, 3])
+    assert error < 0.002, error
+    _ok(client.delete("/api/v1/control/lock", headers=op))
+
+
 @pytest.fixture(scope="module")
 def prepared(client, users):
     """Subject, accepted single-sample calibration, registration, confirmed F3 target."""

@@ -1,0 +1,247 @@
+"""Review of recorded treatment sessions: telemetry export, overview, report and events.
+
+Every role reads (admin, operator, reviewer, integration); docs/review.md has the columns,
+units and the report's definitions.
+
+* ``GET /api/v1/sessions/{session_id}/telemetry?format=csv|json&t_from=&t_to=&every=&rate_hz=
+  &fields=``: the rows, streamed (CSV as the download ``session-<id>.csv``);
+* ``GET /api/v1/sessions/{session_id}/overview?points=``: min/max envelope of the whole
+  session in at most ``points`` spans, for plotting;
+* ``GET /api/v1/sessions/{session_id}/report``: the summary figures;
+* ``GET /api/v1/sessions/{session_id}/events``: the session's event-log entries.
+
+404 for an unknown session; 422 for a bad parameter, naming it and what is allowed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, HTTPException, Query, Request, status
+from fastapi.responses import StreamingResponse
+from sqlmodel import Session
+
+from control.errors import InvalidInput
+from server.auth import Principal, require
+from server.db.models import Role
+from server.live import json_safe
+from server.review import (
+    MAX_POINTS,
+    MAX_RATE_HZ,
+    MIN_POINTS,
+    ExportFormat,
+    Selection,
+    UnknownSession,
+    export_rows,
+    overview_message,
+    session_events,
+    session_report,
+    session_rows,
+)
+
+router = APIRouter(prefix="/api/v1/sessions", tags=["review"])
+Reader = Annotated[Principal, Depends(require(Role))]
+
+_NOT_FOUND = {
+    "description": "No treatment session with this id.",
+    "content": {"application/json": {"example": {"detail": "no treatment session with id 7"}}},
+}
+_BAD_PARAMETER = {
+    "description": "A parameter is not allowed; the message names it and what is allowed.",
+    "content": {
+        "application/json": {
+            "example": {"detail": "fields: unknown 'e_mm'; allowed: seq, t_s, mono_s, ..."}
+        }
+    },
+}
+_CSV_EXAMPLE = (
+    "seq,t_s,phase,flags,e_m,force_meas_n\n"
+    "1200,102.4,contact,TRACKING_FRESH|HEAD_VISIBLE|COIL_VISIBLE|IN_CONTACT|FORCE_MODE,"
+    "0.0021,9.87\n"
+    "1201,102.402,approach,TRACKING_FRESH,,\n"
+)
+_JSON_EXAMPLE = {
+    "columns": ["seq", "t_s", "phase", "flags", "e_m", "force_meas_n"],
+    "units": {"seq": "1", "t_s": "s", "phase": None, "flags": None, "e_m": "m",
+              "force_meas_n": "N"},
+    "rows": [[1200, 102.4, "contact", ["TRACKING_FRESH", "IN_CONTACT", "FORCE_MODE"], 0.0021,
+              9.87], [1201, 102.402, "approach", ["TRACKING_FRESH"], None, None]],
+}  # fmt: skip
+_REPORT_EXAMPLE = {
+    "treatment_id": 7,
+    "state": "done",
+    "outcome": "completed",
+    "interrupted": False,
+    "duration_s": 1800.0,
+    "contact_time_s": 1712.4,
+    "time_to_e_below_3mm_s": 2.31,
+    "final_e_m": 0.0012,
+    "force_time_integral_n_s": 17150.2,
+    "max_contact_force_n": 21.7,
+    "max_contact_force_filtered_n": 20.9,
+    "samples_stored": 899_500,
+    "samples_missing": 500,
+    "sequence_gaps": [{"seq_first": 41_000, "seq_last": 41_499, "samples": 500}],
+    "lossy": True,
+    "notes": ["telemetry is incomplete: 500 of 900000 samples missing in 1 gap(s) ..."],
+}
+
+
+@contextlib.contextmanager
+def _http_errors() -> Iterator[None]:
+    """UnknownSession -> 404, InvalidInput (a bad parameter) -> 422, with the message."""
+    try:
+        yield
+    except UnknownSession as exc:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from None
+    except InvalidInput as exc:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
+
+
+@router.get(
+    "/{session_id}/telemetry",
+    responses={
+        200: {
+            "description": "The rows, streamed: CSV (a download) or JSON.",
+            "content": {
+                "text/csv": {"example": _CSV_EXAMPLE},
+                "application/json": {"example": _JSON_EXAMPLE},
+            },
+        },
+        404: _NOT_FOUND,
+        422: _BAD_PARAMETER,
+    },
+)
+def get_telemetry(
+    session_id: int,
+    request: Request,
+    user: Reader,
+    output: Annotated[
+        ExportFormat, Query(alias="format", description="csv (download) or json")
+    ] = "csv",
+    t_from: Annotated[
+        float | None,
+        Query(allow_inf_nan=False, description="first t_s to include [s]", examples=[100.0]),
+    ] = None,
+    t_to: Annotated[
+        float | None,
+        Query(allow_inf_nan=False, description="last t_s to include [s]", examples=[160.0]),
+    ] = None,
+    every: Annotated[
+        int | None, Query(ge=1, description="keep every N-th row of the range", examples=[10])
+    ] = None,
+    rate_hz: Annotated[
+        float | None,
+        Query(
+            gt=0,
+            le=MAX_RATE_HZ,
+            allow_inf_nan=False,
+            description="or keep one row per 1/rate_hz period [Hz]",
+            examples=[50.0],
+        ),
+    ] = None,
+    fields: Annotated[
+        str | None,
+        Query(
+            description="comma-separated column names or vector fields (tcp_pose, ...); "
+            "seq and t_s always come first",
+            examples=["e_m,force_meas_n,tcp_pose"],
+        ),
+    ] = None,
+) -> StreamingResponse:
+    """The session's telemetry rows (every column SI, unit in its name), streamed."""
+    engine = request.app.state.engine
+    with _http_errors():
+        selection = Selection(t_from=t_from, t_to=t_to, every=every, rate_hz=rate_hz)
+        blocks = session_rows(engine, session_id, selection)
+        chunks = export_rows(blocks, None if fields is None else fields.split(","), fmt=output)
+    if output == "csv":
+        return StreamingResponse(
+            chunks,
+            media_type="text/csv; charset=utf-8",
+            headers={"Content-Disposition": f'attachment; filename="session-{session_id}.csv"'},
+        )
+    return StreamingResponse(chunks, media_type="application/json")
+
+
+@router.get(
+    "/{session_id}/overview",
+    responses={
+        200: {
+            "description": "Per span: seq and time range, samples, min/max of every column.",
+            "content": {
+                "application/json": {
+                    "example": {
+                        "treatment_id": 7,
+                        "points": 2,
+                        "t_first_s": [100.0, 110.0],
+                        "t_last_s": [109.998, 119.998],
+                        "samples": [5000, 5000],
+                        "min": {"force_meas_n": [4.1, 9.2]},
+                        "max": {"force_meas_n": [10.3, 11.0]},
+                    }
+                }
+            },
+        },
+        404: _NOT_FOUND,
+    },
+)
+def get_overview(
+    session_id: int,
+    request: Request,
+    user: Reader,
+    points: Annotated[
+        int,
+        Query(ge=MIN_POINTS, le=MAX_POINTS, description="most spans returned", examples=[500]),
+    ] = 500,
+) -> dict[str, Any]:
+    """The whole session as a min/max envelope of at most ``points`` spans (from the chunk
+    summaries: cheap for any length)."""
+    with Session(request.app.state.engine) as db, _http_errors():
+        result: dict[str, Any] = json_safe(overview_message(db, session_id, points))
+        return result
+
+
+@router.get(
+    "/{session_id}/report",
+    responses={
+        200: {"content": {"application/json": {"example": _REPORT_EXAMPLE}}},
+        404: _NOT_FOUND,
+    },
+)
+def get_report(session_id: int, request: Request, user: Reader) -> dict[str, Any]:
+    """The session's summary figures (None where not computable, the reason in ``notes``)."""
+    with _http_errors():
+        result: dict[str, Any] = json_safe(session_report(request.app.state.engine, session_id))
+        return result
+
+
+@router.get(
+    "/{session_id}/events",
+    responses={
+        200: {
+            "content": {
+                "application/json": {
+                    "example": [
+                        {
+                            "id": 412,
+                            "t_utc": "2025-03-04T10:21:07.123456+00:00",
+                            "t_mono_ns": 81_234_000_000,
+                            "user_id": 2,
+                            "kind": "safety.trip",
+                            "payload": {"kind": "force_abort", "value_n": 46.2},
+                            "hash": "9f2c...",
+                        }
+                    ]
+                }
+            }
+        },
+        404: _NOT_FOUND,
+    },
+)
+def get_events(session_id: int, request: Request, user: Reader) -> list[dict[str, Any]]:
+    """The session's event-log entries in chain order."""
+    with Session(request.app.state.engine) as db, _http_errors():
+        return session_events(db, session_id)
