@@ -190,7 +190,11 @@ def create_app(settings: Settings) -> FastAPI:
         app.state.recorder = recorder
         lock = ControlLock()
         app.state.control_lock = lock
-        treatments = TreatmentRunner(engine, link, recorder, lock, app.state.installation)
+        scene = Scene3D(settings.viser_port)
+        app.state.scene = scene
+        treatments = TreatmentRunner(
+            engine, link, recorder, lock, app.state.installation, scene=scene
+        )
         treatments.start()
         app.state.treatments = treatments
         runs = CalibrationRuns(engine, link, app.state.installation)
@@ -199,8 +203,6 @@ def create_app(settings: Settings) -> FastAPI:
         live = LiveBroadcaster(link, settings.live_rate_hz)
         live.start()
         app.state.live = live
-        scene = Scene3D(settings.viser_port)
-        app.state.scene = scene
         _log.info("3D view on http://127.0.0.1:%d (loopback only)", scene.port)
         scene_task = asyncio.get_running_loop().create_task(_move_scene(link, scene))
         try:
@@ -302,18 +304,34 @@ def create_app(settings: Settings) -> FastAPI:
 
     @app.get(f"{API}/health", tags=["health"])
     def health(request: Request) -> dict[str, Any]:
-        """Whether the console can move the robot: worker alive and beating, telemetry fresh.
+        """Whether the console can move the robot and record: worker alive and beating,
+        telemetry fresh, database reachable.
 
         No authentication (for load balancers and the login page). ``status`` is ``ok`` only
-        when the worker is alive and its newest telemetry row is under 0.5 s old.
+        when the worker is alive, its newest telemetry row is under 0.5 s old (the row's own
+        host-monotonic time) and a query on the database succeeds.
         """
         link: WorkerLink = request.app.state.link
         worker = link.health()
         row = link.latest_telemetry()
-        age = None
-        if row is not None and worker.heartbeat_age_s != float("inf"):
-            age = round(worker.heartbeat_age_s, 4)
-        ok = worker.alive and age is not None and age < 0.5
+        telemetry_age = None
+        if row is not None:
+            telemetry_age = round(time.monotonic() - float(row["mono_s"][0]), 4)
+        heartbeat = None if worker.heartbeat_age_s == float("inf") else worker.heartbeat_age_s
+        database_error = None
+        try:
+            with request.app.state.engine.connect() as connection:
+                connection.exec_driver_sql("SELECT 1")
+        except Exception as exc:  # reported, never raised: health must answer
+            database_error = f"{type(exc).__name__}: {exc}".splitlines()[0][:300]
+        recorder: Recorder = request.app.state.recorder
+        stats = recorder.stats
+        ok = (
+            worker.alive
+            and telemetry_age is not None
+            and telemetry_age < 0.5
+            and database_error is None
+        )
         return {
             "status": "ok" if ok else "degraded",
             "worker": {
@@ -321,7 +339,15 @@ def create_app(settings: Settings) -> FastAPI:
                 "ready": worker.ready,
                 "pid": worker.pid,
                 "reason": worker.reason,
-                "heartbeat_age_s": age,
+                "heartbeat_age_s": None if heartbeat is None else round(heartbeat, 4),
+            },
+            "telemetry_age_s": telemetry_age,
+            "database": {"reachable": database_error is None, "error": database_error},
+            "recorder": {
+                "recording_session_id": stats.treatment_id,
+                "rows_written": stats.rows_written,
+                "rows_lost": stats.lost,
+                "write_errors": stats.errors,
             },
             "session": link.session,
             "robot": settings.robot,

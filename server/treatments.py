@@ -24,6 +24,7 @@ import contextlib
 import itertools
 import logging
 import threading
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
@@ -52,6 +53,7 @@ from server.db.models import (
 from server.installation import Installation
 from server.live import json_safe
 from server.recorder import Recorder
+from server.scene import Scene3D, SceneGeometry
 
 _log = logging.getLogger("uvicorn.error")
 
@@ -112,9 +114,31 @@ def usable_calibration(calibration: Calibration, now: datetime) -> None:
         )
 
 
-def build_setup(
-    db: Session, treatment: TreatmentSession, installation: Installation
-) -> tuple[ctl.Setup, int, int, int]:
+@dataclass(frozen=True)
+class Bound:
+    """What a stored session gives the worker: the Setup, the record ids, the head model."""
+
+    setup: ctl.Setup
+    calibration_id: int
+    registration_id: int
+    target_id: int
+    model: navigation.HeadModel
+
+    def geometry(self) -> SceneGeometry:
+        """The 3D view's head, keep-out sphere and landmarks (head-marker frame)."""
+        sphere = navigation.keep_out_sphere(self.model)
+        return SceneGeometry(
+            T_base_cam=self.setup.T_base_cam,
+            head_centre=self.model.centre,
+            head_semi_axes=self.model.semi_axes,
+            head_rotation=self.model.T_marker_head[:3, :3],
+            sphere_centre=sphere.centre,
+            sphere_radius=sphere.radius,
+            landmarks=self.model.landmarks.labelled_points()[1],
+        )
+
+
+def build_setup(db: Session, treatment: TreatmentSession, installation: Installation) -> Bound:
     """The controller's Setup from a treatment's stored calibration, registration and target.
 
     Raises:
@@ -165,7 +189,7 @@ def build_setup(
         T_tool_marker=None if T_tool_marker is None else np.array(T_tool_marker, dtype=float),
         coil_tool=installation.coil_tool,
     )
-    return setup, calibration.id or 0, registration.id or 0, target.id or 0
+    return Bound(setup, calibration.id or 0, registration.id or 0, target.id or 0, model)
 
 
 _STATE_EVENTS = {
@@ -199,8 +223,10 @@ class TreatmentRunner:
         lock: ControlLock,
         installation: Installation,
         params: ctl.ControllerParams | None = None,
+        scene: Scene3D | None = None,
     ) -> None:
         self._engine, self._link, self._recorder = engine, link, recorder
+        self._scene = scene
         self.lock, self.installation = lock, installation
         self._params = params or ctl.ControllerParams()
         self._mutex = threading.RLock()
@@ -264,12 +290,16 @@ class TreatmentRunner:
                         f"session {self._active} is on the robot: finish or abort it before "
                         f"planning session {treatment_id}"
                     )
-                setup, calibration_id, registration_id, target_id = build_setup(
-                    db, treatment, self.installation
-                )
+                bound = build_setup(db, treatment, self.installation)
             since = self._link.events_since(0)[1]
             self._link.request(
-                Prepare(setup, self._params, calibration_id, registration_id, target_id)
+                Prepare(
+                    bound.setup,
+                    self._params,
+                    bound.calibration_id,
+                    bound.registration_id,
+                    bound.target_id,
+                )
             )
             self._active = treatment_id
             plan_id = next(self._plan_ids)
@@ -280,6 +310,12 @@ class TreatmentRunner:
             if event is None:
                 raise Conflict(f"the worker did not report plan {plan_id} in {PLAN_TIMEOUT_S} s")
             preview: dict[str, Any] = json_safe(dict(event.data))
+            if self._scene is not None:
+                try:  # the view must never fail a plan
+                    self._scene.set_geometry(bound.geometry())
+                    self._scene.show_plan(np.array(preview.get("path") or np.empty((0, 3))))
+                except Exception:
+                    _log.exception("3D view: could not draw the plan")
             self._log(
                 "session.plan_requested",
                 {
