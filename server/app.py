@@ -27,11 +27,13 @@ import logging
 import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect, status
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import FileResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
 from sqlalchemy import Engine
 from sqlmodel import Session, col, select
@@ -355,4 +357,25 @@ def create_app(settings: Settings) -> FastAPI:
             "uptime_s": round(time.monotonic() - request.app.state.started_monotonic, 1),
         }
 
+    _serve_web(app)
     return app
+
+
+WEB_DIR = Path(__file__).resolve().parents[1] / "web"
+"""The browser console's static files (served at ``/``; no build step)."""
+
+
+def _serve_web(app: FastAPI) -> None:
+    """Serve ``web/`` at ``/`` after every API route (``/`` gives ``index.html``)."""
+    if not (WEB_DIR / "index.html").is_file():
+        _log.warning("no browser console in %s: only the API is served", WEB_DIR)
+        return
+
+    @app.get("/", include_in_schema=False)
+    def index() -> FileResponse:
+        return FileResponse(WEB_DIR / "index.html", headers=_NO_CACHE)
+
+    app.mount("/", StaticFiles(directory=WEB_DIR), name="web")
+
+
+_NO_CACHE = {"Cache-Control": "no-cache"}

@@ -1,4 +1,4 @@
-"""Users and API tokens (administrators only).
+"""Users, API tokens and the audit log (administrators only).
 
 * ``GET /api/v1/users``, ``POST /api/v1/users`` (name, role, password), ``POST
   /api/v1/users/{id}/disable`` and ``.../enable``: a disabled user cannot log in and every
@@ -7,19 +7,22 @@
 * ``POST /api/v1/tokens`` (user, name): an API token for an integration, its secret shown in
   this response only; ``GET /api/v1/tokens`` lists them without secrets; ``DELETE
   /api/v1/tokens/{id}`` revokes one.
+* ``GET /api/v1/audit`` (newest first, ``kind_prefix``, ``before_id`` pages back) and
+  ``GET /api/v1/audit/verify``: the hash-chained event log and its verification.
 """
 
 from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, HTTPException, Request, status
+from fastapi import APIRouter, Depends, HTTPException, Query, Request, status
 from pydantic import BaseModel, Field
-from sqlmodel import Session, select
+from sqlmodel import Session, col, select
 
 from control.errors import InvalidInput
 from server.auth import LOGIN_TOKEN_NAME, Principal, add_user, require
-from server.db.models import ApiToken, Role, User
+from server.db.events import verify_chain
+from server.db.models import ApiToken, EventLog, Role, User
 from server.security import new_token
 
 router = APIRouter(prefix="/api/v1", tags=["admin"])
@@ -146,3 +149,48 @@ def revoke_token(token_id: int, request: Request, admin: Admin) -> dict[str, Any
         db.commit()
         db.refresh(token)
         return _token_view(token)
+
+
+def _event_view(row: EventLog) -> dict[str, Any]:
+    return {
+        "id": row.id,
+        "t_utc": row.t_utc.isoformat(),
+        "user_id": row.user_id,
+        "treatment_id": row.treatment_id,
+        "kind": row.kind,
+        "payload": row.payload,
+        "hash": row.hash,
+    }
+
+
+@router.get("/audit")
+def audit_log(
+    request: Request,
+    admin: Admin,
+    kind_prefix: Annotated[str, Query(max_length=64)] = "",
+    before_id: Annotated[int | None, Query(ge=1)] = None,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 200,
+) -> list[dict[str, Any]]:
+    """The audit and event log, newest first (``before_id`` pages back)."""
+    with Session(request.app.state.engine) as db:
+        query = select(EventLog).order_by(col(EventLog.id).desc()).limit(limit)
+        if kind_prefix:
+            query = query.where(col(EventLog.kind).startswith(kind_prefix, autoescape=True))
+        if before_id is not None:
+            query = query.where(col(EventLog.id) < before_id)
+        return [_event_view(row) for row in db.exec(query)]
+
+
+@router.get("/audit/verify")
+def audit_verify(request: Request, admin: Admin) -> dict[str, Any]:
+    """Walk the whole hash chain: ``ok``, entries checked, the first bad entry and why, and the
+    head hash (export it to anchor the log outside the database, docs/storage.md)."""
+    with Session(request.app.state.engine) as db:
+        verdict = verify_chain(db)
+    return {
+        "ok": verdict.ok,
+        "rows": verdict.rows,
+        "first_bad_id": verdict.first_bad_id,
+        "reason": verdict.reason,
+        "head_hash": verdict.head_hash,
+    }

@@ -145,3 +145,17 @@ def test_every_route_but_health_login_and_the_docs_needs_a_token(client):
             assert response.status_code == 401, (method, path, response.status_code)
             checked += 1
     assert checked >= 8
+
+
+def test_the_audit_log_lists_newest_first_and_its_chain_verifies(client, admin):
+    for code in ("AUD-1", "AUD-2"):  # each is logged
+        made = client.post("/api/v1/subjects", json={"code": code}, headers=admin)
+        assert made.status_code == 201, made.text
+    entries = client.get("/api/v1/audit", params={"limit": 5}, headers=admin)
+    assert entries.status_code == 200, entries.text
+    ids = [entry["id"] for entry in entries.json()]
+    assert ids == sorted(ids, reverse=True) and len(ids) >= 2
+    older = client.get("/api/v1/audit", params={"before_id": ids[0]}, headers=admin).json()
+    assert all(entry["id"] < ids[0] for entry in older)
+    verdict = client.get("/api/v1/audit/verify", headers=admin).json()
+    assert verdict["ok"] and verdict["rows"] >= len(ids) and len(verdict["head_hash"]) == 64

@@ -36,6 +36,8 @@ POLICY: dict[str, frozenset[str]] = {
     "GET /api/v1/tokens": ADMIN,
     "POST /api/v1/tokens": ADMIN,
     "DELETE /api/v1/tokens/{token_id}": ADMIN,
+    "GET /api/v1/audit": ADMIN,
+    "GET /api/v1/audit/verify": ADMIN,
     "POST /api/v1/subjects": WRITERS,
     "GET /api/v1/subjects": ALL,
     "GET /api/v1/subjects/{subject_id}": ALL,
