@@ -39,8 +39,8 @@ from control.worker import PHASE_CODES, SESSION_STATE_CODES
 from server.db.models import EventLog, TreatmentSession
 from server.db.telemetry import overview, read_rows, sequence_gaps, stored_rows
 
-ExportFormat = Literal["csv", "json"]
-EXPORT_FORMATS: tuple[ExportFormat, ...] = ("csv", "json")
+ExportFormat = Literal["csv", "json", "tsv"]
+EXPORT_FORMATS: tuple[ExportFormat, ...] = ("csv", "json", "tsv")
 
 MAX_RATE_HZ = 500.0
 """Highest ``rate_hz`` of a decimated export: the loop's rate."""
@@ -227,6 +227,7 @@ def export_rows(
     controller); ``flags`` are the set flag names, ``|``-joined (CSV) or a list (JSON).
 
     * CSV: a header of the column names, then one line per row.
+    * TSV: the same, tab-separated, with ``n/a`` for a missing value (BIDS' convention).
     * JSON: ``{"columns": [...], "units": {column: unit or null}, "rows": [[...], ...]}``.
 
     Args:
@@ -244,6 +245,8 @@ def export_rows(
     blocks: Iterable[Rows] = [rows] if isinstance(rows, np.ndarray) else rows
     if fmt == "csv":
         return _csv_chunks(blocks, columns)
+    if fmt == "tsv":
+        return _csv_chunks(blocks, columns, delimiter="\t", missing="n/a")
     return _json_chunks(blocks, columns)
 
 
@@ -255,15 +258,26 @@ def _split(blocks: Iterable[Rows]) -> Iterator[Rows]:
             yield block[start : start + BLOCK_ROWS]
 
 
-def _csv_chunks(blocks: Iterable[Rows], columns: tuple[Column, ...]) -> Iterator[str]:
+def _csv_chunks(
+    blocks: Iterable[Rows],
+    columns: tuple[Column, ...],
+    *,
+    delimiter: str = ",",
+    missing: str | None = None,
+) -> Iterator[str]:
+    """CSV (or, with ``delimiter`` and ``missing``, TSV) text; ``missing`` replaces None
+    (csv writes None as an empty cell)."""
     buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
+    writer = csv.writer(buffer, lineterminator="\n", delimiter=delimiter)
     writer.writerow([c.name for c in columns])
     yield buffer.getvalue()
     for block in _split(blocks):
         buffer.seek(0)
         buffer.truncate()
-        writer.writerows(zip(*(_cells(block, c, joined_flags=True) for c in columns), strict=True))
+        cells = [_cells(block, c, joined_flags=True) for c in columns]
+        if missing is not None:
+            cells = [[missing if v is None else v for v in column] for column in cells]
+        writer.writerows(zip(*cells, strict=True))
         yield buffer.getvalue()
 
 

@@ -80,6 +80,8 @@ class Scene3D:
         self._arrows: dict[str, viser.ArrowsHandle] = {}
         self._error: viser.LineSegmentsHandle | None = None
         self._plan: viser.LineSegmentsHandle | None = None
+        self._T_base_cam: Transform | None = None
+        self._digitized: viser.PointCloudHandle | None = None
 
     def _refuse_sharing(self) -> None:
         websock = self.server._websock_server
@@ -100,6 +102,7 @@ class Scene3D:
     def set_geometry(self, geometry: SceneGeometry) -> None:
         """Draw the head, landmarks and keep-out sphere under the headband marker."""
         self._geometry = geometry
+        self._T_base_cam = geometry.T_base_cam
         scene = self.server.scene
         scene.add_icosphere(
             "/head_marker/head",
@@ -123,6 +126,22 @@ class Scene3D:
             colors=(20, 120, 255),
             point_size=0.006,
         )
+
+    def set_calibration(self, T_base_cam: Transform) -> None:
+        """Place the headband marker (and what hangs from it) with this calibration before a
+        session's geometry is known (digitizing)."""
+        self._T_base_cam = np.array(T_base_cam, dtype=float)
+
+    def show_digitized(self, points_marker: Points) -> None:
+        """Draw the points digitized so far (N, 3) [m], headband-marker frame (N = 0 clears)."""
+        if self._digitized is not None:
+            self._digitized.remove()
+            self._digitized = None
+        points = np.asarray(points_marker, dtype=np.float32).reshape(-1, 3)
+        if len(points):
+            self._digitized = self.server.scene.add_point_cloud(
+                "/head_marker/digitized", points=points, colors=(0, 200, 120), point_size=0.008
+            )
 
     def show_plan(self, path_base: Points | None) -> None:
         """Draw the planned path (N, 3) [m] in the base, or remove it (None)."""
@@ -148,11 +167,11 @@ class Scene3D:
                 cmd = row["wrench_cmd"]
                 self._force("commanded", tcp[:3], R @ cmd[:3], (40, 180, 60))
             head = row["head_marker"]
-            geometry = getattr(self, "_geometry", None)
-            if geometry is not None and np.all(np.isfinite(head)):
+            T_base_cam = self._T_base_cam
+            if T_base_cam is not None and np.all(np.isfinite(head)):
                 T_cam = np.eye(4)
                 T_cam[:3, :3], T_cam[:3, 3] = quat_to_matrix(head[3:]), head[:3]
-                T = geometry.T_base_cam @ T_cam
+                T = T_base_cam @ T_cam
                 self._marker.position, self._marker.wxyz = (
                     tuple(T[:3, 3].tolist()),
                     _wxyz(T[:3, :3]),

@@ -19,6 +19,7 @@ Every change goes to the hash-chained event log with the user.
 from __future__ import annotations
 
 import itertools
+import logging
 import math
 from typing import Annotated, Any, Literal
 
@@ -35,7 +36,16 @@ from control.registration import predicted_tre
 from control.tentwenty import TEN_TWENTY_NAMES
 from server.auth import CurrentPrincipal, Principal, require
 from server.db.events import append_event
-from server.db.models import Registration, Role, Subject, Target, TargetMethod, utc_now
+from server.db.models import (
+    Calibration,
+    CalibrationStatus,
+    Registration,
+    Role,
+    Subject,
+    Target,
+    TargetMethod,
+    utc_now,
+)
 from server.installation import Installation
 from server.treatments import Conflict, NotFound, head_model_of
 
@@ -45,6 +55,7 @@ Writer = Annotated[Principal, Depends(require([Role.ADMIN, Role.OPERATOR, Role.I
 
 POINT_LIMIT_M = 5.0
 """Coordinates in the head-marker frame beyond this [m] cannot be a head: refused."""
+_log = logging.getLogger("uvicorn.error")
 _DIGITIZE_IDS = itertools.count(1)
 REQUIRED = ("nasion", "lpa", "rpa", "forehead")
 OPTIONAL = ("inion", "vertex")
@@ -167,7 +178,8 @@ def create_registration(body: NewRegistration, request: Request, user: Operator)
         )
         db.commit()
         db.refresh(row)
-        return registration_view(row)
+    request.app.state.digitized = {}  # the next digitization starts a new set
+    return registration_view(row)
 
 
 class DigitizeRequest(BaseModel):
@@ -180,6 +192,33 @@ class DigitizeRequest(BaseModel):
 
 
 DIGITIZE_TIMEOUT_S = 5.0
+
+
+def _show_digitized(request: Request, point: str, position: list[float]) -> None:
+    """Let the 3D view show every point digitized since the last registration (placed with
+    the accepted calibration, if there is one). The view never fails a digitization."""
+    state = request.app.state
+    points: dict[str, list[float]] = getattr(state, "digitized", {})
+    name = point
+    if point == "scalp":
+        name = f"scalp{sum(1 for key in points if key.startswith('scalp'))}"
+    points[name] = position
+    state.digitized = points
+    scene = getattr(state, "scene", None)
+    if scene is None:
+        return
+    try:
+        with Session(state.engine) as db:
+            accepted = db.exec(
+                select(Calibration)
+                .where(Calibration.status == CalibrationStatus.ACCEPTED.value)
+                .order_by(col(Calibration.id).desc())
+            ).first()
+        if accepted is not None:
+            scene.set_calibration(np.array(accepted.matrices["T_base_cam"], dtype=float))
+        scene.show_digitized(np.array(list(points.values()), dtype=float))
+    except Exception:
+        _log.exception("3D view: could not show the digitized points")
 
 
 @router.post("/registrations/digitize")
@@ -215,6 +254,7 @@ def digitize(body: DigitizeRequest, request: Request, user: Operator) -> dict[st
         raise Conflict(f"the worker did not answer the digitization of {body.point}")
     if not event.data.get("ok"):
         raise Conflict(str(event.data.get("error") or event.message))
+    _show_digitized(request, body.point, list(event.data["position_marker"]))
     return {
         "point": body.point,
         "position_marker": event.data["position_marker"],

@@ -20,11 +20,12 @@ from collections.abc import Iterator
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, status
-from fastapi.responses import StreamingResponse
+from fastapi.responses import Response, StreamingResponse
 from sqlmodel import Session
 
 from control.errors import InvalidInput
 from server.auth import Principal, require
+from server.bids import bids_archive
 from server.db.models import Role
 from server.live import json_safe
 from server.review import (
@@ -119,7 +120,7 @@ def get_telemetry(
     request: Request,
     user: Reader,
     output: Annotated[
-        ExportFormat, Query(alias="format", description="csv (download) or json")
+        ExportFormat, Query(alias="format", description="csv or tsv (downloads) or json")
     ] = "csv",
     t_from: Annotated[
         float | None,
@@ -157,11 +158,14 @@ def get_telemetry(
         selection = Selection(t_from=t_from, t_to=t_to, every=every, rate_hz=rate_hz)
         blocks = session_rows(engine, session_id, selection)
         chunks = export_rows(blocks, None if fields is None else fields.split(","), fmt=output)
-    if output == "csv":
+    if output in ("csv", "tsv"):
+        media = "text/csv" if output == "csv" else "text/tab-separated-values"
         return StreamingResponse(
             chunks,
-            media_type="text/csv; charset=utf-8",
-            headers={"Content-Disposition": f'attachment; filename="session-{session_id}.csv"'},
+            media_type=f"{media}; charset=utf-8",
+            headers={
+                "Content-Disposition": f'attachment; filename="session-{session_id}.{output}"'
+            },
         )
     return StreamingResponse(chunks, media_type="application/json")
 
@@ -245,3 +249,31 @@ def get_events(session_id: int, request: Request, user: Reader) -> list[dict[str
     """The session's event-log entries in chain order."""
     with Session(request.app.state.engine) as db, _http_errors():
         return session_events(db, session_id)
+
+
+@router.get(
+    "/{session_id}/export/bids",
+    responses={
+        200: {"description": "A zip of the BIDS-like folder.", "content": {"application/zip": {}}},
+        404: _NOT_FOUND,
+        422: _BAD_PARAMETER,
+    },
+)
+def get_bids(
+    session_id: int,
+    request: Request,
+    user: Reader,
+    rate_hz: Annotated[
+        float,
+        Query(gt=0, le=MAX_RATE_HZ, allow_inf_nan=False, description="rows per second [Hz]"),
+    ] = 50.0,
+) -> Response:
+    """The session as a BIDS-like folder (server.bids): coil positions TSV + JSON sidecar
+    (``CoilDriver: robot``), events TSV, dataset description."""
+    with _http_errors():
+        data = bids_archive(request.app.state.engine, session_id, rate_hz)
+    return Response(
+        data,
+        media_type="application/zip",
+        headers={"Content-Disposition": f'attachment; filename="session-{session_id}-bids.zip"'},
+    )

@@ -719,3 +719,45 @@ def test_the_openapi_schema_has_examples_for_the_review_endpoints(api):
         responses = paths[f"/api/v1/sessions/{{session_id}}/{endpoint}"]["get"]["responses"]
         assert "example" in responses["200"]["content"]["application/json"]
         assert "404" in responses
+
+
+def test_the_bids_export_has_the_coil_positions_their_sidecar_and_the_events(
+    engine, signal_id, stored
+):
+    import csv
+    import io
+    import json
+    import zipfile
+
+    from server.bids import bids_archive
+
+    with Session(engine) as db:
+        append_event(
+            db,
+            kind="safety.trip",
+            payload={"message": "contact force 30 N", "t_s": float(stored["t_s"][1500])},
+            treatment_id=signal_id,
+        )
+        db.commit()
+    archive = zipfile.ZipFile(io.BytesIO(bids_archive(engine, signal_id, rate_hz=50.0)))
+    names = set(archive.namelist())
+    tsv_name = next(n for n in names if n.endswith("_coilpos.tsv"))
+    assert tsv_name.startswith("sub-S") and "/ses-" in tsv_name and "/tms/" in tsv_name
+    assert {"dataset_description.json", "participants.tsv"} <= names
+    sidecar = json.loads(archive.read(tsv_name.replace(".tsv", ".json")))
+    assert sidecar["CoilDriver"] == "robot" and sidecar["SamplingFrequency"] == 50.0
+    table = list(csv.DictReader(io.StringIO(archive.read(tsv_name).decode()), delimiter="\t"))
+    # 50 Hz over 6 s with 0.2 s lost: one row per 20 ms period that has rows
+    assert 280 <= len(table) <= 300
+    assert float(table[0]["onset"]) == 0.0 and table[0]["t_s"] == repr(float(stored["t_s"][0]))
+    assert table[0]["e_m"] == "n/a"  # NaN before contact: BIDS's n/a
+    assert set(sidecar["Columns"]) >= {"onset", "t_s", "tcp_x_m", "force_meas_n"}
+    assert sidecar["Columns"]["force_meas_n"]["Units"] == "N"
+    events = list(
+        csv.DictReader(
+            io.StringIO(archive.read(tsv_name.replace("_coilpos.tsv", "_events.tsv")).decode()),
+            delimiter="\t",
+        )
+    )
+    trip = next(e for e in events if e["trial_type"] == "safety.trip")
+    assert float(trip["onset"]) == pytest.approx(float(stored["t_s"][1500] - stored["t_s"][0]))

@@ -69,6 +69,7 @@ POLICY: dict[str, frozenset[str]] = {
     "GET /api/v1/sessions/{session_id}/overview": ALL,
     "GET /api/v1/sessions/{session_id}/report": ALL,
     "GET /api/v1/sessions/{session_id}/events": ALL,
+    "GET /api/v1/sessions/{session_id}/export/bids": ALL,
 }
 MOTION = {
     "POST /api/v1/sessions/{session_id}/" + command

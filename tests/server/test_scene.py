@@ -81,3 +81,19 @@ def test_the_scene_follows_a_telemetry_row(scene):
     row["target_pose"] = np.nan
     scene.update(row)
     assert not scene._target.visible
+
+
+def test_digitized_points_hang_from_the_marker_placed_by_the_calibration(scene):
+    T_base_cam = make_transform(np.eye(3), [1.0, 0.0, 0.5])
+    scene.set_calibration(T_base_cam)
+    row = np.zeros(1, TELEMETRY_DTYPE)[0]
+    row["tcp_pose"] = np.nan
+    row["target_pose"] = np.nan
+    row["head_marker"] = [0.2, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
+    scene.update(row)
+    np.testing.assert_allclose(scene._marker.position, [1.2, 0.0, 0.5], atol=1e-12)
+    scene.show_digitized(np.array([[0.0, 0.1, 0.0], [0.07, 0.0, -0.02]]))
+    assert scene._digitized is not None
+    np.testing.assert_allclose(scene._digitized.points, [[0.0, 0.1, 0.0], [0.07, 0.0, -0.02]])
+    scene.show_digitized(np.empty((0, 3)))
+    assert scene._digitized is None
