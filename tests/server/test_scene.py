@@ -94,6 +94,9 @@ def test_digitized_points_hang_from_the_marker_placed_by_the_calibration(scene):
     np.testing.assert_allclose(scene._marker.position, [1.2, 0.0, 0.5], atol=1e-12)
     scene.show_digitized(np.array([[0.0, 0.1, 0.0], [0.07, 0.0, -0.02]]))
     assert scene._digitized is not None
-    np.testing.assert_allclose(scene._digitized.points, [[0.0, 0.1, 0.0], [0.07, 0.0, -0.02]])
+    # viser sends point clouds as float16: 0.1 mm is plenty for the view
+    np.testing.assert_allclose(
+        scene._digitized.points, [[0.0, 0.1, 0.0], [0.07, 0.0, -0.02]], atol=1e-4
+    )
     scene.show_digitized(np.empty((0, 3)))
     assert scene._digitized is None
