@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import hashlib
 import itertools
+import logging
+import math
 import threading
+import zlib
 from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta, timezone
 
@@ -98,6 +101,7 @@ def _rows(first_seq: int, n: int, seed: int = 0) -> np.ndarray:
     rows["e_m"] = np.abs(rng.normal(1e-3, 2e-4, n))
     rows["tau_over_fc_m"] = np.nan
     rows["cycle_s"] = 0.002 + rng.normal(0.0, 2e-6, n)
+    rows["mono_s"] = 86_400.0 + seq * 0.002 + rng.normal(0.0, 2e-5, n)
     return rows
 
 
@@ -567,6 +571,76 @@ def test_entry_hash_covers_every_field() -> None:
 
 # --------------------------------------------------------------------------- telemetry
 
+_EXACT_FIELDS = (
+    "seq",
+    "t_s",
+    "mono_s",
+    "cycle",
+    "session_state",
+    "phase",
+    "flags",
+    "tracker_frame",
+)
+_F32_MAX = float(np.finfo(np.float32).max)
+_F32_LIMIT = 2.0**128 - 2.0**103
+"""Half an ulp above float32's largest value: from here on float32 rounds to inf (ties to even)."""
+
+_STORABLE = st.one_of(
+    st.floats(min_value=-_F32_MAX, max_value=_F32_MAX),  # float64 subnormals included
+    st.floats(width=32),  # every float32: NaN, ±inf, subnormals
+    st.sampled_from([math.nextafter(_F32_LIMIT, 0.0), -math.nextafter(_F32_LIMIT, 0.0), 1e-300]),
+)
+"""Values a rounded field can hold: finite values float32 does not round to inf, NaN, ±inf."""
+
+
+@st.composite
+def _storable_rows(draw: st.DrawFn) -> np.ndarray:
+    """1-4 rows of arbitrary bytes, their rounded fields holding values of :data:`_STORABLE`."""
+    n = draw(st.integers(min_value=1, max_value=4))
+    size = n * TELEMETRY_DTYPE.itemsize
+    rows = np.frombuffer(draw(st.binary(min_size=size, max_size=size)), TELEMETRY_DTYPE).copy()
+    for name in telemetry.ROUNDED_FIELDS:
+        lanes = rows[name].size
+        values = draw(st.lists(_STORABLE, min_size=lanes, max_size=lanes))
+        rows[name] = np.array(values, dtype=np.float64).reshape(rows[name].shape)
+    return rows
+
+
+def _assert_stored_as_promised(stored: np.ndarray, rows: np.ndarray) -> None:
+    """Exact fields bit for bit; rounded fields np.float32(x) widened (-0.0 too), NaN as NaN."""
+    for name in _EXACT_FIELDS:
+        assert stored[name].tobytes() == rows[name].tobytes(), name
+    for name in telemetry.ROUNDED_FIELDS:
+        original, got = rows[name].ravel(), stored[name].ravel()
+        nan = np.isnan(original)
+        assert np.array_equal(np.isnan(got), nan), name
+        expected = np.array([np.float32(x) for x in original[~nan]], dtype=np.float64)
+        assert got[~nan].tobytes() == expected.tobytes(), name
+        finite = np.isfinite(original)  # the documented bound: 2**-24 relative, 2**-150 absolute
+        error = np.abs(got[finite] - original[finite])
+        assert np.all(error <= np.maximum(2.0**-24 * np.abs(original[finite]), 2.0**-150)), name
+
+
+def _shuffle_zlib(rows: np.ndarray) -> bytes:
+    """``shuffle-zlib/1`` as docs/storage.md specifies it (the first version wrote it)."""
+    planes = [
+        np.ascontiguousarray(rows[name])
+        .view(np.uint8)
+        .reshape(len(rows), -1, TELEMETRY_DTYPE[name].base.itemsize)
+        .transpose(1, 2, 0)
+        .tobytes()
+        for name in TELEMETRY_DTYPE.names or ()
+    ]
+    return zlib.compress(b"".join(planes), 6)
+
+
+def test_only_measured_and_derived_floats_are_rounded() -> None:
+    names = set(TELEMETRY_DTYPE.names or ())
+    floats = {name for name in names if TELEMETRY_DTYPE[name].base == np.float64}
+    assert set(telemetry.ROUNDED_FIELDS) == floats - {"t_s", "mono_s"}
+    assert names - set(telemetry.ROUNDED_FIELDS) == set(_EXACT_FIELDS)
+    assert set(telemetry.DELTA_FIELDS) <= set(_EXACT_FIELDS)
+
 
 @settings(max_examples=60, deadline=None)
 @given(
@@ -576,9 +650,11 @@ def test_entry_hash_covers_every_field() -> None:
         )
     )
 )
-def test_chunk_encoding_round_trips_any_bytes_exactly(raw: bytes) -> None:
+def test_the_lossless_codec_round_trips_any_bytes_exactly(raw: bytes) -> None:
     rows = np.frombuffer(raw, dtype=TELEMETRY_DTYPE)
-    decoded = telemetry.decode_rows(telemetry.encode_rows(rows), len(rows))
+    data = telemetry.encode_rows(rows, telemetry.LOSSLESS_CODEC)
+    assert data == _shuffle_zlib(rows)  # the format the first version wrote, unchanged
+    decoded = telemetry.decode_rows(data, len(rows), telemetry.LOSSLESS_CODEC)
     assert decoded.dtype == TELEMETRY_DTYPE
     assert decoded.tobytes() == raw
 
@@ -606,29 +682,155 @@ def test_the_chunk_summary_bounds_every_row(forces: list[float], flags: list[int
     )
 
 
-def test_chunks_round_trip_bit_exactly(engine: sa.Engine) -> None:
+@settings(max_examples=80, deadline=None)
+@given(_storable_rows())
+def test_the_codec_keeps_exact_fields_bit_for_bit_and_rounds_the_rest_to_float32(
+    rows: np.ndarray,
+) -> None:
+    decoded = telemetry.decode_rows(telemetry.encode_rows(rows), len(rows))
+    assert telemetry.CODEC != telemetry.LOSSLESS_CODEC
+    assert decoded.dtype == TELEMETRY_DTYPE
+    _assert_stored_as_promised(decoded, rows)
+    assert telemetry.round_rows(rows).tobytes() == decoded.tobytes()
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("wrench_meas", 3.5e38),
+        ("e_n_m", -1e300),
+        ("tcp_pose", _F32_LIMIT),
+        ("late_s", float(np.finfo(np.float64).max)),
+    ],
+)
+def test_a_finite_value_float32_cannot_hold_is_refused_naming_its_field(
+    field: str, value: float
+) -> None:
+    rows = _rows(40, 10)
+    rows[field][3] = value
+    for encode in (telemetry.encode_rows, telemetry.round_rows):
+        with pytest.raises(telemetry.TelemetryFormatError, match=f"field {field} holds .* seq 43"):
+            encode(rows)
+
+
+def test_the_largest_value_below_the_limit_rounds_to_float32s_largest() -> None:
+    rows = _rows(0, 2)
+    rows["force_meas_n"] = [math.nextafter(_F32_LIMIT, 0.0), -math.nextafter(_F32_LIMIT, 0.0)]
+    decoded = telemetry.decode_rows(telemetry.encode_rows(rows), 2)
+    assert decoded["force_meas_n"].tolist() == [_F32_MAX, -_F32_MAX]
+
+
+def test_a_chunk_float32_cannot_hold_is_stored_exactly_with_the_lossless_codec(
+    engine: sa.Engine, caplog: pytest.LogCaptureFixture
+) -> None:
+    with Session(engine) as db:
+        treatment_id = _treatment(db).id
+    assert treatment_id is not None
+    rows = _rows(0, 1000)
+    rows["force_meas_n"][700] = 1e39  # a bug's value: kept as it is, neither refused nor inf
+    with caplog.at_level(logging.WARNING, logger="server.db.telemetry"):
+        _write(engine, treatment_id, rows[:500])
+        _write(engine, treatment_id, rows[500:])
+    assert "force_meas_n holds 1e+39 at seq 700" in caplog.text
+    assert "shuffle-zlib/1" in caplog.text
+    with Session(engine) as db:
+        chunks = db.exec(select(TelemetryChunk).order_by(TelemetryChunk.seq_first)).all()
+        assert [c.codec for c in chunks] == [telemetry.CODEC, telemetry.LOSSLESS_CODEC]
+        stored = telemetry.read_rows(db, treatment_id)
+        view = telemetry.overview(db, treatment_id, 2)
+    _assert_stored_as_promised(stored[:500], rows[:500])
+    assert stored[500:].tobytes() == rows[500:].tobytes()
+    assert view["max"]["force_meas_n"][1] == 1e39
+
+
+def test_chunks_round_trip_as_the_codec_promises(engine: sa.Engine) -> None:
     with Session(engine) as db:
         treatment_id = _treatment(db).id
     assert treatment_id is not None
     rows = _rows(1000, 1250, seed=3)
-    rows["e_n_m"][5] = -0.0  # a signed zero and a NaN with a payload survive
+    rows["e_n_m"][5] = -0.0  # a signed zero, a NaN with a payload, ±inf, an underflow survive
     rows["theta_rad"][7] = np.frombuffer(b"\x01\x00\x00\x00\x00\x00\xf8\x7f", "<f8")[0]
+    rows["wrench_meas"][9] = [np.inf, -np.inf, 0.1, 1e-300, -1e-300, 1e-40]
+    rows["mono_s"][600:] += 2.0**21  # the monotonic clock crosses a binade: exact all the same
     for start in range(0, len(rows), 500):
         _write(engine, treatment_id, rows[start : start + 500])
     with Session(engine) as db:
         stored = telemetry.read_rows(db, treatment_id)
         assert stored.dtype == TELEMETRY_DTYPE
-        assert stored.tobytes() == rows.tobytes()
+        _assert_stored_as_promised(stored, rows)
+        assert np.signbit(stored["e_n_m"][5]) and np.isnan(stored["theta_rad"][7])
+        assert stored["wrench_meas"][9].tolist() == [
+            np.inf,
+            -np.inf,
+            float(np.float32(0.1)),
+            0.0,
+            -0.0,
+            float(np.float32(1e-40)),  # a float32 subnormal
+        ]
         assert telemetry.stored_rows(db, treatment_id) == 1250
         assert telemetry.sequence_gaps(db, treatment_id) == []
         chunks = db.exec(select(TelemetryChunk).order_by(TelemetryChunk.seq_first)).all()
-        assert [(c.seq_first, c.seq_last) for c in chunks] == [
-            (1000, 1499),
-            (1500, 1999),
-            (2000, 2249),
+        assert [(c.seq_first, c.seq_last, c.codec) for c in chunks] == [
+            (1000, 1499, telemetry.CODEC),
+            (1500, 1999, telemetry.CODEC),
+            (2000, 2249, telemetry.CODEC),
         ]
         assert chunks[0].t_first == rows["t_s"][:500].min()
-        assert sum(len(c.data) for c in chunks) < rows.nbytes  # compressed
+        lossless = sum(len(_shuffle_zlib(rows[s : s + 500])) for s in range(0, len(rows), 500))
+        assert sum(len(c.data) for c in chunks) < lossless < rows.nbytes
+
+
+def test_chunks_of_the_lossless_codec_still_decode_next_to_new_ones(engine: sa.Engine) -> None:
+    with Session(engine) as db:
+        treatment_id = _treatment(db).id
+        assert treatment_id is not None
+        rows = _rows(0, 1000)
+        old = rows[:500]
+        db.add(  # a chunk as the first version wrote it
+            TelemetryChunk(
+                treatment_id=treatment_id,
+                seq_first=0,
+                seq_last=499,
+                t_first=float(old["t_s"].min()),
+                t_last=float(old["t_s"].max()),
+                codec="shuffle-zlib/1",
+                layout=telemetry.LAYOUT,
+                data=_shuffle_zlib(old),
+                summary=telemetry.summarize_rows(old).tobytes(),
+            )
+        )
+        db.commit()
+    _write(engine, treatment_id, rows[500:])
+    t_from, t_to = float(rows["t_s"][450]), float(rows["t_s"][550])
+    with Session(engine) as db:
+        stored = telemetry.read_rows(db, treatment_id)
+        window = telemetry.read_rows(db, treatment_id, t_from=t_from, t_to=t_to)
+        view = telemetry.overview(db, treatment_id, 1)
+    assert stored[:500].tobytes() == old.tobytes()
+    _assert_stored_as_promised(stored[500:], rows[500:])
+    assert window.tobytes() == stored[(stored["t_s"] >= t_from) & (stored["t_s"] <= t_to)].tobytes()
+    assert view["max"]["force_meas_n"][0] == np.fmax.reduce(stored["force_meas_n"])
+
+
+def test_the_overview_shows_the_extremes_of_the_stored_rows(engine: sa.Engine) -> None:
+    with Session(engine) as db:
+        treatment_id = _treatment(db).id
+    assert treatment_id is not None
+    rows = _rows(0, 1000)
+    rows["force_meas_n"][321] = 42.123456789  # not a float32: its rounding is the extreme
+    rows["e_n_m"][654] = -0.987654321
+    for start in (0, 500):
+        _write(engine, treatment_id, rows[start : start + 500])
+    with Session(engine) as db:
+        stored = telemetry.read_rows(db, treatment_id)
+        view = telemetry.overview(db, treatment_id, 2)
+    for k, part in enumerate((stored[:500], stored[500:])):
+        for name in telemetry.ROUNDED_FIELDS:
+            low, high = np.fmin.reduce(part[name], axis=0), np.fmax.reduce(part[name], axis=0)
+            assert np.array_equal(view["min"][name][k], low, equal_nan=True), name
+            assert np.array_equal(view["max"][name][k], high, equal_nan=True), name
+    assert view["max"]["force_meas_n"][0] == float(np.float32(42.123456789)) != 42.123456789
+    assert view["min"]["e_n_m"][1] == float(np.float32(-0.987654321))
 
 
 def test_a_time_window_reads_only_its_rows(engine: sa.Engine) -> None:
@@ -641,8 +843,8 @@ def test_a_time_window_reads_only_its_rows(engine: sa.Engine) -> None:
     t_from, t_to = float(rows["t_s"][640]), float(rows["t_s"][1490])
     with Session(engine) as db:
         window = telemetry.read_rows(db, treatment_id, t_from=t_from, t_to=t_to)
-        expected = rows[(rows["t_s"] >= t_from) & (rows["t_s"] <= t_to)]
-        assert window.tobytes() == expected.tobytes()
+        expected = rows[(rows["t_s"] >= t_from) & (rows["t_s"] <= t_to)]  # t_s is exact
+        _assert_stored_as_promised(window, expected)
         assert len(telemetry.read_rows(db, treatment_id, t_from=1e9)) == 0
         with pytest.raises(InvalidInput, match="t_from"):
             telemetry.read_rows(db, treatment_id, t_from=2.0, t_to=1.0)
@@ -793,24 +995,47 @@ def test_overview_of_an_empty_session_is_empty(engine: sa.Engine) -> None:
             telemetry.overview(db, treatment_id, 0)
 
 
-def test_a_chunk_of_another_layout_is_refused_not_misread(engine: sa.Engine) -> None:
+@pytest.mark.parametrize(("column", "value"), [("layout", "0123456789abcdef"), ("codec", "lz4/1")])
+def test_a_chunk_of_another_layout_or_codec_is_refused_not_misread(
+    engine: sa.Engine, column: str, value: str
+) -> None:
     with Session(engine) as db:
         treatment_id = _treatment(db).id
     assert treatment_id is not None
     _write(engine, treatment_id, _rows(0, 10))
     with Session(engine) as db:
         chunk = db.exec(select(TelemetryChunk)).one()
-        chunk.layout = "0123456789abcdef"
+        setattr(chunk, column, value)
         db.commit()
-        with pytest.raises(telemetry.TelemetryFormatError, match=f"chunk {chunk.id}"):
+        with pytest.raises(telemetry.TelemetryFormatError, match=f"chunk {chunk.id} is .*{value}"):
             telemetry.read_rows(db, treatment_id)
 
 
-def test_damaged_chunk_data_is_reported() -> None:
+@pytest.mark.parametrize("codec", [telemetry.CODEC, telemetry.LOSSLESS_CODEC])
+def test_damaged_chunk_data_is_reported(codec: str) -> None:
     with pytest.raises(telemetry.TelemetryFormatError, match="damaged"):
-        telemetry.decode_rows(b"not zlib", 1)
+        telemetry.decode_rows(b"not compressed", 1, codec)
     with pytest.raises(telemetry.TelemetryFormatError, match="rows need"):
-        telemetry.decode_rows(telemetry.encode_rows(_rows(0, 3)), 4)
+        telemetry.decode_rows(telemetry.encode_rows(_rows(0, 3), codec), 4, codec)
+
+
+def test_an_unknown_codec_is_refused_both_ways() -> None:
+    with pytest.raises(telemetry.TelemetryFormatError, match="unknown telemetry codec 'lz4/1'"):
+        telemetry.decode_rows(b"", 1, "lz4/1")
+    with pytest.raises(InvalidInput, match="unknown telemetry codec 'lz4/1'"):
+        telemetry.encode_rows(_rows(0, 3), "lz4/1")
+
+
+_SMALL_CHUNK = telemetry.encode_rows(_rows(0, 20, seed=5))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(min_value=0, max_value=len(_SMALL_CHUNK) - 1), st.integers(1, 255))
+def test_any_changed_byte_of_a_chunk_is_refused_not_misread(position: int, change: int) -> None:
+    damaged = bytearray(_SMALL_CHUNK)
+    damaged[position] ^= change  # the xz container's CRC-32s cover headers and data
+    with pytest.raises(telemetry.TelemetryFormatError):
+        telemetry.decode_rows(bytes(damaged), 20)
 
 
 def test_concurrent_chunk_writers_never_store_an_overlap(engine: sa.Engine) -> None:
