@@ -10,8 +10,11 @@ then runs (SPEC §3-§5):
 
 * ``APPROACH`` (phases 1-3): follow the plan with ``speedL`` (plan velocity plus a
   proportional correction of the pose error); in phase 3 contact is the wrist force along the
-  coil axis rising ``contact_threshold_n`` above its value when phase 3 began. Reaching the
-  end of phase 3 (the overshoot) without contact is a fault, not a success.
+  coil axis rising more than ``contact_threshold_n`` above its baseline (the mean of the
+  first ``contact_baseline_cycles`` cycles of phase 3) in ``contact_confirm_cycles``
+  consecutive cycles: one noisy sample, in the baseline or after it, is never a contact (a
+  contact declared in the air would zero the sensor there). Reaching the end of phase 3 (the
+  overshoot) without contact is a fault, not a success.
 * ``ZEROING`` (phase 4): retreat 5 mm, rest, ``zeroFtSensor``, return to the contact point.
 * ``CONTACT``: re-apply damping and gain, then every cycle the force/torque law
   (control.contact.force_torque_step) toward the target recomputed from the latest headband
@@ -157,6 +160,10 @@ class ControllerParams:
         contact_threshold_n: rise of the force along the coil axis [N] that means contact in
             phase 3. 3 N: above the UR5e wrist's noise (σ well under 1 N after filtering) and
             far below the 45 N abort; the paper gives no value.
+        contact_baseline_cycles: cycles at the start of phase 3 whose mean force is the
+            baseline (10: 20 ms; its noise is the sensor's divided by √10).
+        contact_confirm_cycles: consecutive cycles above the threshold that make a contact
+            (3: 6 ms, 0.06 mm of travel at the 10 mm/s final-approach cap).
         position_gain: [1/s] plan-following correction of the position error (5: a 1 mm lag
             adds 5 mm/s), small against the zone speeds.
         rotation_gain: [1/s] the same for the orientation error.
@@ -174,6 +181,8 @@ class ControllerParams:
     safety: SafetyLimits = HARD_CAPS
     period_s: float = 0.002
     contact_threshold_n: float = 3.0
+    contact_baseline_cycles: int = 10
+    contact_confirm_cycles: int = 3
     position_gain: float = 5.0
     rotation_gain: float = 5.0
     speed_acceleration: float = 1.0
@@ -192,6 +201,12 @@ class ControllerParams:
             "stop_deceleration",
         ):
             float_field(self, name, low=0.0, low_open=True)
+        for name, high in (("contact_baseline_cycles", 100), ("contact_confirm_cycles", 50)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= high:
+                raise InvalidInput(
+                    f"ControllerParams.{name} must be an integer in [1, {high}], got {value!r}"
+                )
         if not self.retract_distance_m >= self.safety.retract_distance_min_m:
             raise InvalidInput(
                 "ControllerParams.retract_distance_m must be at least the safety minimum "
@@ -253,7 +268,10 @@ class ControllerState:
         plan: the plan being followed (APPROACH, ZEROING), else None.
         plan_t0_s: time at which plan time 0 was (shifted forward while holding).
         T_base_target: (4, 4) the target in the base from the last good headband frame.
-        baseline_force: force along the coil axis [N] when phase 3 began (None before).
+        baseline_force: the mean force along the coil axis [N] over the first cycles of
+            phase 3 (None until those cycles are in).
+        baseline_sum, baseline_samples: the sum and count gathered for it so far.
+        contact_cycles: consecutive phase-3 cycles so far above the contact threshold.
         zeroed: the F/T sensor has been zeroed in this phase 4.
         schedule: the force schedule's state (None until force control starts).
         retract_from: (3,) where the retract started, and ``retract_axis`` its direction.
@@ -273,6 +291,9 @@ class ControllerState:
     supervisor: SupervisorState
     t_prev_s: float
     baseline_force: float | None = None
+    baseline_sum: float = 0.0
+    baseline_samples: int = 0
+    contact_cycles: int = 0
     zeroed: bool = False
     schedule: ScheduleState | None = None
     retract_from: Vec3 | None = None
@@ -640,19 +661,36 @@ def _approach(
     T = measurement.T_base_tool
     along = float(measurement.wrench_base[:3] @ T[:3, 2])
     if tau >= plan.t_approach_start:
-        baseline = state.baseline_force if state.baseline_force is not None else along
-        state = replace(state, baseline_force=baseline)
-        if along - baseline > params.contact_threshold_n:
-            zeroing = _plan_zeroing(T, params.approach)
-            touched = replace(
-                state, phase=Phase.ZEROING, plan=zeroing, plan_t0_s=measurement.t_s, zeroed=False
+        baseline = state.baseline_force
+        if baseline is None:
+            total, count = state.baseline_sum + along, state.baseline_samples + 1
+            if count >= params.contact_baseline_cycles:
+                baseline = total / count
+            state = replace(
+                state, baseline_force=baseline, baseline_sum=total, baseline_samples=count
             )
-            return Step(
-                touched,
-                (SpeedL(_STILL, params.speed_acceleration),),
-                verdict,
-                events=(f"contact: {along - baseline:.1f} N along the coil axis",),
-            )
+        elif along - baseline > params.contact_threshold_n:
+            above = state.contact_cycles + 1
+            state = replace(state, contact_cycles=above)
+            if above >= params.contact_confirm_cycles:
+                zeroing = _plan_zeroing(T, params.approach)
+                touched = replace(
+                    state,
+                    phase=Phase.ZEROING,
+                    plan=zeroing,
+                    plan_t0_s=measurement.t_s,
+                    zeroed=False,
+                )
+                return Step(
+                    touched,
+                    (SpeedL(_STILL, params.speed_acceleration),),
+                    verdict,
+                    events=(
+                        f"contact: {along - baseline:.1f} N along the coil axis for {above} cycles",
+                    ),
+                )
+        elif state.contact_cycles:
+            state = replace(state, contact_cycles=0)
         if tau >= plan.duration:
             return _fault(
                 state,

@@ -143,6 +143,23 @@ def _parser() -> argparse.ArgumentParser:
     )
     record_bench.add_argument("--seconds", type=_seconds, default=60.0, help="wall time [s]")
     record_bench.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    stream_bench = target.add_parser(
+        "stream",
+        help="the live stream: N websocket clients on a real console in contact",
+        description="Start a real console (uvicorn, worker on the paced twin) in a temporary "
+        "data directory, drive a session into contact over REST, connect N clients to "
+        "/ws/live and report per-client rate, sample-to-receipt latency and the worker's late "
+        "cycles during the run (bench/stream.py).",
+    )
+    stream_bench.add_argument("--clients", type=int, default=10, help="websocket clients")
+    stream_bench.add_argument("--seconds", type=_seconds, default=30.0, help="streaming [s]")
+    stream_bench.add_argument(
+        "--live-rate-hz", type=float, default=30.0, help="the server's live rate [Hz], 1-60"
+    )
+    stream_bench.add_argument(
+        "--baseline-s", type=float, default=10.0, help="in contact with no client first [s]"
+    )
+    stream_bench.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     return parser
 
 
@@ -192,6 +209,20 @@ def _experiment(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
+    if args.bench == "stream":
+        from bench import stream  # noqa: PLC0415 (needs httpx and websockets clients)
+
+        try:
+            figures_stream = stream.run(
+                args.clients,
+                args.seconds,
+                live_rate_hz=args.live_rate_hz,
+                baseline_s=args.baseline_s,
+            )
+        except CoilPilotError as exc:
+            return _fail("bench stream", exc)
+        emit(figures_stream, args.out)
+        return 0
     if args.bench == "record":
         try:
             emit(record.measure(args.seconds), args.out)

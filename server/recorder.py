@@ -4,9 +4,10 @@ database, in batches, with proof that none was lost.
 A thread drains the ring (control.telemetry via control.link) every ``interval_s`` and keeps
 up with it whether or not a session is being recorded, so that the ring never laps it. While
 a treatment session is active (:meth:`Recorder.begin` .. :meth:`Recorder.end`) the rows are
-written once ``chunk_rows`` (500, 1 s at 500 Hz) have gathered or ``max_latency_s`` has
-passed, as chunks of at most ``chunk_rows`` consecutive rows (server.db.telemetry: fuller
-chunks compress better, docs/storage.md). The chunks' sequence numbers let
+written as whole chunks of ``chunk_rows`` (500, 1 s at 500 Hz) consecutive rows as soon as
+they have gathered, and whatever is left once its oldest row has waited ``max_latency_s``
+(and at the end of a session): fuller chunks compress better (server.db.telemetry,
+docs/storage.md). The chunks' sequence numbers let
 :func:`server.db.telemetry.sequence_gaps` prove afterwards that every row is there. Rows the
 ring overwrote before they were read are counted in :attr:`RecorderStats.lost` and reported
 through ``on_loss`` (the server logs them as an event): never silently.
@@ -78,7 +79,8 @@ class Recorder:
         self._thread: threading.Thread | None = None
         self._next_seq = 0
         self._treatment: int | None = None
-        self._pending: list[tuple[int, np.ndarray]] = []  # (treatment id, rows)
+        # (treatment id, rows, monotonic time they were read): kept until written
+        self._pending: list[tuple[int, np.ndarray, float]] = []
         self._rows_read = self._rows_written = self._lost = self._errors = 0
 
     # ------------------------------------------------------------------ lifecycle
@@ -133,16 +135,17 @@ class Recorder:
     # ------------------------------------------------------------------ the thread
 
     def _run(self) -> None:
-        last_flush = time.monotonic()
         while not self._stop.wait(self._interval_s):
             try:
                 self._drain()
                 with self._lock:
-                    pending = sum(len(part) for _, part in self._pending)
-                    due = time.monotonic() - last_flush >= self._max_latency_s
-                    if pending >= self._chunk_rows or due:
-                        self._flush_locked()
-                        last_flush = time.monotonic()
+                    if not self._pending:
+                        continue
+                    oldest = min(read_at for _, _, read_at in self._pending)
+                    if time.monotonic() - oldest >= self._max_latency_s:
+                        self._flush_locked()  # everything: the latency bound
+                    elif sum(len(part) for _, part, _ in self._pending) >= self._chunk_rows:
+                        self._flush_locked(full_chunks_only=True)
             except Exception:  # a recorder that dies silently would lose a session
                 _log.exception("recorder cycle failed; retrying")
 
@@ -171,16 +174,33 @@ class Recorder:
         self._next_seq = read.next_seq
         self._rows_read += len(read.rows)
         if self._treatment is not None and len(read.rows):
-            self._pending.append((self._treatment, read.rows))
+            self._pending.append((self._treatment, read.rows, time.monotonic()))
 
-    def _flush_locked(self) -> None:
+    def _flush_locked(self, *, full_chunks_only: bool = False) -> None:
         """Write the pending rows, each to the session it was read for; rows whose write
-        failed stay pending (with their session) and are retried, even after :meth:`end`."""
-        kept: list[tuple[int, np.ndarray]] = []
-        for treatment_id in dict.fromkeys(t for t, _ in self._pending):
-            rows = np.concatenate([part for t, part in self._pending if t == treatment_id])
-            if not self._write(treatment_id, rows):
-                kept.append((treatment_id, rows))
+        failed stay pending (with their session) and are retried, even after :meth:`end`.
+
+        ``full_chunks_only``: write whole chunks of ``chunk_rows`` and keep the rest for the
+        next flush (fuller chunks compress better, docs/storage.md); the latency bound
+        forces the rest out ``max_latency_s`` after it was read.
+        """
+        kept: list[tuple[int, np.ndarray, float]] = []
+        for treatment_id in dict.fromkeys(t for t, _, _ in self._pending):
+            parts = [(rows, at) for t, rows, at in self._pending if t == treatment_id]
+            rows = np.concatenate([part for part, _ in parts])
+            count = len(rows)
+            if full_chunks_only:
+                count -= count % self._chunk_rows
+            if count and not self._write(treatment_id, rows[:count]):
+                count = 0
+            if count < len(rows):  # the rest keeps the read time of the oldest part in it
+                offset, oldest = 0, parts[-1][1]
+                for part, at in parts:
+                    if offset + len(part) > count:
+                        oldest = at
+                        break
+                    offset += len(part)
+                kept.append((treatment_id, rows[count:], oldest))
         self._pending = kept
 
     def _write(self, treatment_id: int, rows: np.ndarray) -> bool:

@@ -306,3 +306,58 @@ def test_a_badly_fitting_headband_does_not_steer_the_coil():
     result = ctl.step(setup(), ctl.ControllerParams(), contact.state, measurement)
     np.testing.assert_array_equal(result.state.T_base_target, good_target)
     assert any(v.kind == "fit_error" for v in result.verdict.violations)
+
+
+def _in_phase_3(world: World, state: ctl.ControllerState):
+    """Step to the start of the final approach (phase 3)."""
+    params = ctl.ControllerParams()
+    while True:
+        result = ctl.step(setup(), params, state, world.measurement())
+        world.execute(result.commands)
+        state = result.state
+        if state.baseline_samples > 0:
+            return state
+
+
+def test_one_noisy_sample_in_the_baseline_or_after_it_is_not_a_contact():
+    world = World(home())
+    state = _in_phase_3(world, started(world))
+    params = ctl.ControllerParams()
+    # A baseline sample 4 N low, then single 4 N spikes: never three cycles in a row.
+    readings = [-4.0] + [0.0] * (params.contact_baseline_cycles - 2) + [0.0] * 5
+    readings += [4.0, 0.0, 4.0, 4.0, 0.0, 4.0, 0.0] * 4
+    world.extra_force = 0.0
+    for extra in readings:
+        world.extra_force = extra
+        result = ctl.step(setup(), params, state, world.measurement())
+        world.execute(result.commands)
+        state = result.state
+        assert state.phase is ctl.Phase.APPROACH, result.events
+    assert state.baseline_force is not None
+
+
+def test_a_force_rise_held_for_the_confirm_cycles_is_a_contact():
+    world = World(home())
+    state = _in_phase_3(world, started(world))
+    params = ctl.ControllerParams()
+    for _ in range(params.contact_baseline_cycles + 2):
+        result = ctl.step(setup(), params, state, world.measurement())
+        world.execute(result.commands)
+        state = result.state
+    world.extra_force = 3.5
+    phases = []
+    for _ in range(params.contact_confirm_cycles):
+        result = ctl.step(setup(), params, state, world.measurement())
+        world.execute(result.commands)
+        state = result.state
+        phases.append(state.phase)
+    assert phases[:-1] == [ctl.Phase.APPROACH] * (params.contact_confirm_cycles - 1)
+    assert phases[-1] is ctl.Phase.ZEROING
+    assert "for 3 cycles" in result.events[0]
+
+
+def test_contact_detection_parameters_are_validated():
+    with pytest.raises(InvalidInput, match="contact_confirm_cycles must be an integer"):
+        ctl.ControllerParams(contact_confirm_cycles=0)
+    with pytest.raises(InvalidInput, match="contact_baseline_cycles must be an integer"):
+        ctl.ControllerParams(contact_baseline_cycles=2.5)  # type: ignore[arg-type]
