@@ -22,9 +22,9 @@ $(VENV)/.installed-dev: $(BIN)/python pyproject.toml
 	$(PIP) install -e '.[dev]'
 	@touch $@ $(VENV)/.installed
 
-## make run: start CoilPilot on the simulator (for now: the control-core demo, see README)
+## make run: start the console on the simulator (MuJoCo twin); open the URL it prints
 run: $(VENV)/.installed
-	$(BIN)/coilpilot demo
+	$(BIN)/coilpilot serve
 
 ## make test: every check: ruff lint + format, mypy (strict), import-linter, pytest
 test: lint typecheck contracts pytest

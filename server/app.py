@@ -49,6 +49,7 @@ from server.auth import (
     ensure_admin,
     login,
     principal_for,
+    revoke_bearer,
 )
 from server.calibration_runs import CalibrationRuns
 from server.control_lock import ControlLock, LockRequired
@@ -272,6 +273,12 @@ def create_app(settings: Settings) -> FastAPI:
             "expires_in_s": int(LOGIN_TOKEN_LIFETIME.total_seconds()),
             "user": {"name": user.name, "role": user.role},
         }
+
+    @app.post(f"{API}/auth/logout", tags=["auth"])
+    def post_logout(request: Request, principal: CurrentPrincipal) -> dict[str, Any]:
+        """Revoke the bearer token of this request (a login token or an API token)."""
+        revoke_bearer(request.app.state.engine, request)
+        return {"revoked": True, "user": principal.name}
 
     @app.get(f"{API}/auth/me", tags=["auth"])
     def get_me(principal: CurrentPrincipal) -> dict[str, Any]:

@@ -24,6 +24,7 @@ from sqlalchemy import Engine
 from sqlmodel import Session, select
 
 from control.errors import InvalidInput
+from server.db.events import append_event
 from server.db.models import ApiToken, Role, User, utc_now
 from server.security import hash_password, new_token, token_digest, verify_password
 
@@ -155,6 +156,26 @@ def current_principal(request: Request) -> Principal:
 
 
 CurrentPrincipal = Annotated[Principal, Depends(current_principal)]
+
+
+def revoke_bearer(engine: Engine, request: Request) -> None:
+    """Revoke the token that authenticated ``request`` (logout), with an event in the log."""
+    secret = _bearer(request)
+    if secret is None:
+        return
+    with Session(engine) as db:
+        row = db.exec(select(ApiToken).where(ApiToken.token_hash == token_digest(secret))).first()
+        if row is None or row.revoked:
+            return
+        row.revoked = True
+        db.add(row)
+        append_event(
+            db,
+            kind="auth.logout",
+            payload={"token_id": row.id, "prefix": row.prefix},
+            user_id=row.user_id,
+        )
+        db.commit()
 
 
 def require(roles: Iterable[Role]) -> Callable[[Principal], Principal]:

@@ -275,7 +275,9 @@ def _serve(args: argparse.Namespace) -> int:
         return _fail("serve", exc)
     print(
         f"CoilPilot on http://{settings.host}:{settings.port}/ (robot {settings.robot}, "
-        f"tracker {settings.tracker}, data {settings.resolved_data_dir}); Ctrl-C stops it",
+        f"tracker {settings.tracker}, data {settings.resolved_data_dir}); Ctrl-C stops it. "
+        "First start: log in as 'admin' with COILPILOT_ADMIN_PASSWORD, or with the password "
+        "printed once below; add users on the Admin page or with `coilpilot user add`.",
         flush=True,
     )
     config = uvicorn.Config(

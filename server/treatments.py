@@ -39,6 +39,7 @@ from control.errors import CoilPilotError, InvalidInput
 from control.ipc import EventKind, Prepare, RequestPlan, WorkerEvent
 from control.landmarks import Landmarks
 from control.link import WorkerLink
+from control.safety.limits import SafetyLimits
 from server.auth import Principal
 from server.control_lock import ControlLock
 from server.db.events import append_event
@@ -253,6 +254,11 @@ class TreatmentRunner:
         self._follow()
 
     @property
+    def limits(self) -> SafetyLimits:
+        """The safety limits the controller runs with."""
+        return self._params.safety
+
+    @property
     def active(self) -> int | None:
         """The id of the treatment session bound to the worker, or None."""
         with self._mutex:
@@ -402,9 +408,7 @@ class TreatmentRunner:
 
     # ------------------------------------------------------------------ events
 
-    def _close(
-        self, treatment_id: int, outcome: str, who: Principal | None, reason: str
-    ) -> None:
+    def _close(self, treatment_id: int, outcome: str, who: Principal | None, reason: str) -> None:
         """End the session: its recording first (the recorder writes in its own transaction),
         then its row and the log; unbind it from the worker.
 

@@ -22,6 +22,7 @@ allowed), or when another operator holds the lock; 503 when the worker cannot ta
 
 from __future__ import annotations
 
+from dataclasses import asdict
 from datetime import datetime
 from typing import Annotated, Any
 
@@ -371,3 +372,11 @@ def tracker_status(request: Request, user: CurrentPrincipal) -> dict[str, Any]:
         "head_marker": head,
         "installation": request.app.state.installation.as_json(),
     }
+
+
+@router.get("/safety/limits")
+def safety_limits(request: Request, user: CurrentPrincipal) -> dict[str, Any]:
+    """The safety limits the controller applies (control.safety.limits; SAFETY.md), SI units
+    with the unit in each name; they can only be tighter than SAFETY.md's defaults."""
+    runner = _runner(request)
+    return {name: value for name, value in asdict(runner.limits).items()}

@@ -29,6 +29,7 @@ POLICY: dict[str, frozenset[str]] = {
     "GET /api/v1/health": PUBLIC,
     "POST /api/v1/auth/login": PUBLIC,
     "GET /api/v1/auth/me": ALL,
+    "POST /api/v1/auth/logout": ALL,
     "GET /api/v1/users": ADMIN,
     "POST /api/v1/users": ADMIN,
     "POST /api/v1/users/{user_id}/disable": ADMIN,
@@ -65,12 +66,14 @@ POLICY: dict[str, frozenset[str]] = {
     "GET /api/v1/control": ALL,
     "GET /api/v1/robot": ALL,
     "GET /api/v1/tracker": ALL,
+    "GET /api/v1/safety/limits": ALL,
     "GET /api/v1/sessions/{session_id}/telemetry": ALL,
     "GET /api/v1/sessions/{session_id}/overview": ALL,
     "GET /api/v1/sessions/{session_id}/report": ALL,
     "GET /api/v1/sessions/{session_id}/events": ALL,
     "GET /api/v1/sessions/{session_id}/export/bids": ALL,
 }
+LOGOUT = "POST /api/v1/auth/logout"
 MOTION = {
     "POST /api/v1/sessions/{session_id}/" + command
     for command in (
@@ -157,7 +160,8 @@ def test_no_motion_endpoint_is_open_to_the_integration_or_reviewer_role():
 def test_every_role_gets_exactly_what_the_policy_allows(console):
     client, headers = console
     problems = []
-    for endpoint in sorted(POLICY):
+    # Logging out revokes the token the request carries: last, so the others still have one.
+    for endpoint in sorted(POLICY, key=lambda e: (e == LOGOUT, e)):
         allowed = POLICY[endpoint]
         anonymous = _call(client, endpoint, None)
         if allowed == PUBLIC:
@@ -178,3 +182,22 @@ def test_every_role_gets_exactly_what_the_policy_allows(console):
             if response.status_code >= 500:
                 problems.append(f"{endpoint}: {role} got a server error {response.text}")
     assert problems == []
+
+
+def test_logging_out_revokes_the_token(console):
+    client, _ = console
+    admin = client.post(
+        "/api/v1/auth/login", json={"name": "admin", "password": ADMIN_PASSWORD}
+    ).json()["token"]
+    password = "someone's long password"
+    made = client.post(
+        "/api/v1/users",
+        json={"name": "leaver", "role": "reviewer", "password": password},
+        headers={"Authorization": f"Bearer {admin}"},
+    )
+    assert made.status_code == 201, made.text
+    token = client.post("/api/v1/auth/login", json={"name": "leaver", "password": password})
+    mine = {"Authorization": f"Bearer {token.json()['token']}"}
+    assert client.get("/api/v1/auth/me", headers=mine).status_code == 200
+    assert client.post("/api/v1/auth/logout", headers=mine).json()["revoked"]
+    assert client.get("/api/v1/auth/me", headers=mine).status_code == 401

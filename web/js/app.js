@@ -121,7 +121,14 @@ function logout(message) {
 async function boot() {
   api.onUnauthorized((error) => logout(`You were logged out: the console no longer accepts this login `
     + `(it expired, was revoked, or the user was disabled). Log in again. (HTTP 401: ${error.detail})`));
-  document.getElementById("logout").addEventListener("click", () => logout("Logged out."));
+  document.getElementById("logout").addEventListener("click", async () => {
+    try {  // revoke the login token on the server; forget it here whatever the answer
+      await api.post("/auth/logout");
+    } catch (error) {
+      // an expired or revoked token is logged out already
+    }
+    logout("Logged out.");
+  });
   window.addEventListener("hashchange", route);
   if (api.token()) {
     try {

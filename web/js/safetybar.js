@@ -1,12 +1,13 @@
 // The fixed safety bar: STOP and RETRACT always in reach, the session's safety state in words,
 // the tracking, contact and compensation indicators and the force budget, from the live stream.
 
+import { request } from "./api.js";
 import { fill, h } from "./dom.js";
 import { clock, num } from "./format.js";
 
-/** SAFETY.md req 1: contact force above this aborts [N] (the server does not report the site's
- * own limit yet; it may only be lower). */
-const FORCE_ABORT_N = 45;
+/** SAFETY.md req 1's default: contact force above this aborts [N]; replaced by the limit the
+ * controller really uses (GET /api/v1/safety/limits) as soon as the server answers. */
+let FORCE_ABORT_N = 45;
 
 export const STATE_WORDS = {
   idle: "Idle: nothing planned",
@@ -37,6 +38,10 @@ const SAFETY_EVENTS = new Set(["safety", "robot", "server_lost", "error"]);
 export function mountSafetyBar(element, control, live) {
   let telemetry = live.latest;
   let lastSafety = null;
+  request("GET", "/safety/limits").then((limits) => {
+    FORCE_ABORT_N = limits.force_abort_n;
+    render();
+  }).catch(() => {});  // the default stands; the bar says which limit it shows
 
   const stop = h("button", { class: "stop", type: "button", "data-testid": "stop",
     title: "Stop the robot now (Space or Escape)", onclick: () => control.stop("button") },
