@@ -184,28 +184,39 @@ class Scene3D:
                 self._error_vector(tcp[:3], target[:3])
 
     def _force(self, name: str, at: Vec3, force: Vec3, color: tuple[int, int, int]) -> None:
-        old = self._arrows.pop(name, None)
-        if old is not None:
-            old.remove()
-        if not (np.all(np.isfinite(force)) and np.all(np.isfinite(at))):
-            return
-        if math.sqrt(float(force @ force)) < 0.5:
+        """Show the arrow ``name`` (updated in place: re-adding nodes at 30 Hz makes the
+        browser rebuild them), hidden when the force is unknown or under 0.5 N."""
+        handle = self._arrows.get(name)
+        shown = bool(np.all(np.isfinite(force)) and np.all(np.isfinite(at)))
+        shown = shown and math.sqrt(float(force @ force)) >= 0.5
+        if not shown:
+            if handle is not None:
+                handle.visible = False
             return
         points = np.array([[at, at + FORCE_SCALE_M_PER_N * force]], dtype=np.float32)
-        self._arrows[name] = self.server.scene.add_arrows(
-            f"/force_{name}", points=points, colors=color, shaft_radius=0.002,
-            head_radius=0.005, head_length=0.01,
-        )  # fmt: skip
+        if handle is None:
+            self._arrows[name] = self.server.scene.add_arrows(
+                f"/force_{name}", points=points, colors=color, shaft_radius=0.002,
+                head_radius=0.005, head_length=0.01,
+            )  # fmt: skip
+        else:
+            handle.points = points
+            handle.visible = True
 
     def _error_vector(self, tcp: Vec3, target: Vec3) -> None:
-        if self._error is not None:
-            self._error.remove()
-            self._error = None
-        if np.all(np.isfinite(tcp)):
-            points = np.array([[tcp, target]], dtype=np.float32)
+        handle = self._error
+        if not np.all(np.isfinite(tcp)):
+            if handle is not None:
+                handle.visible = False
+            return
+        points = np.array([[tcp, target]], dtype=np.float32)
+        if handle is None:
             self._error = self.server.scene.add_line_segments(
                 "/error", points=points, colors=(255, 255, 0), thickness=0.0015
             )
+        else:
+            handle.points = points
+            handle.visible = True
 
     def close(self) -> None:
         """Stop the viser server."""

@@ -78,9 +78,17 @@ def test_the_scene_follows_a_telemetry_row(scene):
     np.testing.assert_allclose(
         commanded[1] - commanded[0], [0, 0, -12 * FORCE_SCALE_M_PER_N], atol=1e-6
     )
+    arrow = scene._arrows["measured"]
+    row["wrench_meas"] = [0.0, 0.0, -20.0, 0.0, 0.0, 0.0]
+    scene.update(row)  # moved in place, not removed and added again (the browser rebuilds)
+    assert scene._arrows["measured"] is arrow and arrow.visible
+    np.testing.assert_allclose(
+        arrow.points[0][1] - arrow.points[0][0], [0, 0, -20 * FORCE_SCALE_M_PER_N], atol=1e-6
+    )
+    row["wrench_meas"] = np.nan
     row["target_pose"] = np.nan
     scene.update(row)
-    assert not scene._target.visible
+    assert not scene._target.visible and not arrow.visible
 
 
 def test_digitized_points_hang_from_the_marker_placed_by_the_calibration(scene):
