@@ -335,6 +335,12 @@ class TreatmentRunner:
             )
             return preview
 
+    def _robot_time(self) -> float | None:
+        """The robot clock now (the newest telemetry row's ``t_s``), for the server's own
+        events, so that review places them on the telemetry's timeline."""
+        row = self._link.latest_telemetry()
+        return None if row is None else float(row["t_s"][0])
+
     def _log(
         self, kind: str, payload: dict[str, Any], who: Principal | None, treatment_id: int | None
     ) -> None:
@@ -342,7 +348,7 @@ class TreatmentRunner:
             append_event(
                 db,
                 kind=kind,
-                payload=payload,
+                payload={**payload, "t_s": self._robot_time()},
                 user_id=None if who is None else who.user_id,
                 treatment_id=treatment_id,
             )
@@ -368,7 +374,7 @@ class TreatmentRunner:
                 append_event(
                     db,
                     kind="session.confirmed",
-                    payload={"plan_id": plan_id, "user": who.name},
+                    payload={"plan_id": plan_id, "user": who.name, "t_s": self._robot_time()},
                     user_id=who.user_id,
                     treatment_id=treatment_id,
                 )
@@ -435,7 +441,12 @@ class TreatmentRunner:
             append_event(
                 db,
                 kind="session.ended",
-                payload={"outcome": outcome, "reason": reason, "last_seq": treatment.last_seq},
+                payload={
+                    "outcome": outcome,
+                    "reason": reason,
+                    "last_seq": treatment.last_seq,
+                    "t_s": self._robot_time(),
+                },
                 user_id=None if who is None else who.user_id,
                 treatment_id=treatment_id,
             )

@@ -222,8 +222,14 @@ def test_a_session_is_planned_confirmed_reaches_contact_and_finishes_recorded(
     with Session(engine) as db:
         assert sequence_gaps(db, sid) == []
         assert stored_rows(db, sid) == row["last_seq"] - row["first_seq"] + 1
-        kinds = {e.kind for e in db.exec(select(EventLog).where(EventLog.treatment_id == sid))}
+        logged = list(db.exec(select(EventLog).where(EventLog.treatment_id == sid)))
+        kinds = {e.kind for e in logged}
         assert {"session.plan_requested", "session.confirmed", "session.state"} <= kinds
+        # every entry of the session's run is on the robot clock of its telemetry
+        run = [e for e in logged if e.kind not in ("session.created", "session.changed")]
+        assert all(isinstance(e.payload.get("t_s"), float) for e in run), [
+            e.kind for e in run if not isinstance(e.payload.get("t_s"), float)
+        ]
         assert verify_chain(db).ok
     again = client.post(f"/api/v1/sessions/{sid}/plan", headers=op)
     assert again.status_code == 409 and "ended" in again.json()["detail"]
