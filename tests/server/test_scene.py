@@ -33,8 +33,12 @@ def scene():
 
 
 def test_the_view_listens_on_loopback_only(scene):
-    with socket.create_connection(("127.0.0.1", scene.port), timeout=2):
-        pass
+    # A whole HTTP exchange, so that viser's server closes its side before the view stops
+    # (a connection left half-open is an unclosed-socket warning in a later test).
+    with socket.create_connection(("127.0.0.1", scene.port), timeout=5) as connection:
+        connection.sendall(b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n")
+        while connection.recv(65536):
+            pass
     address = _external_ip()
     if address is not None:  # a machine with a non-loopback address: it must not answer there
         with pytest.raises(OSError):
