@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from sqlalchemy import Engine
 from sqlmodel import Session
 
 from control.link import WorkerLink
@@ -17,7 +18,8 @@ from server.db.telemetry import read_rows, sequence_gaps, stored_rows
 from server.recorder import Recorder
 
 
-def test_every_row_of_a_session_is_stored_and_none_outside_it(tmp_path: Path):
+def _one_session(tmp_path: Path) -> tuple[Engine, int, WorkerLink]:
+    """A fresh SQLite database with one treatment session, and a started worker (twin)."""
     url = f"sqlite:///{tmp_path / 'rec.db'}"
     migrate(url)
     engine = make_engine(url)
@@ -31,9 +33,15 @@ def test_every_row_of_a_session_is_stored_and_none_outside_it(tmp_path: Path):
         treatment = TreatmentSession(subject_id=subject.id, operator_id=user.id)
         db.add(treatment)
         db.commit()
+        assert treatment.id is not None
         treatment_id = treatment.id
     link = WorkerLink(backends.factory(backends.BackendSpec(paced=True)))
     link.start()
+    return engine, treatment_id, link
+
+
+def test_every_row_of_a_session_is_stored_and_none_outside_it(tmp_path: Path):
+    engine, treatment_id, link = _one_session(tmp_path)
     recorder = Recorder(engine, link, interval_s=0.05, chunk_rows=100)
     try:
         recorder.start()
@@ -62,22 +70,7 @@ def test_rows_whose_write_failed_at_the_end_of_a_session_are_written_later_to_it
 ):
     """A database error while a session ends keeps its rows, tagged with that session, and
     the next flush writes them there (nothing dropped, nothing written to another session)."""
-    url = f"sqlite:///{tmp_path / 'rec.db'}"
-    migrate(url)
-    engine = make_engine(url)
-    with Session(engine) as db:
-        user = User(name="op", role="operator")
-        db.add(user)
-        db.commit()
-        subject = Subject(code="S01", created_by=user.id)
-        db.add(subject)
-        db.commit()
-        treatment = TreatmentSession(subject_id=subject.id, operator_id=user.id)
-        db.add(treatment)
-        db.commit()
-        treatment_id = treatment.id
-    link = WorkerLink(backends.factory(backends.BackendSpec(paced=True)))
-    link.start()
+    engine, treatment_id, link = _one_session(tmp_path)
     recorder = Recorder(engine, link, interval_s=0.05, chunk_rows=100, max_latency_s=60.0)
     import server.recorder as recorder_module
 

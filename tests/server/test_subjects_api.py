@@ -4,49 +4,29 @@ hash-chained event log with its user."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
-from fastapi.testclient import TestClient
 from sqlmodel import Session, select
-from support.net import free_port
+from support import apps
 
-from server.app import create_app
 from server.db.events import verify_chain
 from server.db.models import EventLog
-from server.settings import load_settings
-
-ADMIN_PASSWORD = "the admin's long password"
 
 
 @pytest.fixture(scope="module")
 def client(tmp_path_factory: pytest.TempPathFactory):
-    settings = load_settings(
-        data_dir=Path(tmp_path_factory.mktemp("console")),
-        viser_port=free_port(),
-        admin_password=ADMIN_PASSWORD,
-    )
-    with TestClient(create_app(settings)) as test_client:
-        yield test_client
-
-
-def _login(client: TestClient, name: str, password: str) -> dict[str, str]:
-    token = client.post("/api/v1/auth/login", json={"name": name, "password": password})
-    return {"Authorization": f"Bearer {token.json()['token']}"}
+    yield from apps.console(tmp_path_factory)
 
 
 @pytest.fixture(scope="module")
 def users(client):
-    admin = _login(client, "admin", ADMIN_PASSWORD)
-    headers = {"admin": admin}
-    for name, role in (("op", "operator"), ("rev", "reviewer"), ("ris", "integration")):
-        password = f"{name} password long"
-        made = client.post(
-            "/api/v1/users", json={"name": name, "role": role, "password": password}, headers=admin
-        )
-        assert made.status_code == 201
-        headers[role] = _login(client, name, password)
-    return headers
+    return apps.users(
+        client,
+        {
+            "operator": ("op", "operator"),
+            "reviewer": ("rev", "reviewer"),
+            "integration": ("ris", "integration"),
+        },
+    )
 
 
 def test_an_operator_registers_a_subject_and_everyone_reads_it(client, users):

@@ -54,9 +54,10 @@ def _save(path: Path) -> None:
 
 @pytest.fixture(scope="session")
 def browser() -> Iterator[Browser]:
-    """Chromium, headless (skips when Debian's chromium is not installed)."""
+    """Chromium, headless. Missing, the browser tests fail (never skip silently): .ci/run
+    installs it; elsewhere run `apt-get install chromium`."""
     if not Path(CHROMIUM).exists():
-        pytest.skip(f"{CHROMIUM} is not installed (apt-get install chromium)")
+        pytest.fail(f"{CHROMIUM} is not installed: apt-get install chromium (.ci/run does)")
     with sync_playwright() as playwright:
         browser = playwright.chromium.launch(
             executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True
