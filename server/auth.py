@@ -115,19 +115,30 @@ def login(engine: Engine, name: str, password: str) -> tuple[str, User]:
 
 def principal_for(engine: Engine, secret: str) -> Principal | None:
     """The caller a bearer token belongs to, or None (unknown, revoked, expired, disabled)."""
+    found = authenticate(engine, secret)
+    return found if isinstance(found, Principal) else None
+
+
+def authenticate(engine: Engine, secret: str) -> Principal | str:
+    """The caller a bearer token belongs to, or why it is refused (in words, for the 401)."""
     with Session(engine) as db:
         row = db.exec(select(ApiToken).where(ApiToken.token_hash == token_digest(secret))).first()
-        if row is None or row.revoked:
-            return None
+        if row is None:
+            return "this token is not known to the console"
+        if row.revoked:
+            return "this token was revoked (logged out, or by an administrator)"
         now = utc_now()
         if (
             row.name.startswith(LOGIN_TOKEN_NAME + "-")
             and now - row.created_at > LOGIN_TOKEN_LIFETIME
         ):
-            return None
+            hours = LOGIN_TOKEN_LIFETIME.total_seconds() / 3600
+            return f"this login expired ({hours:g} h after it was made): log in again"
         user = db.get(User, row.user_id)
-        if user is None or user.disabled or user.id is None:
-            return None
+        if user is None or user.id is None:
+            return "this token's user does not exist"
+        if user.disabled:
+            return f"user {user.name} is disabled (an administrator can enable them)"
         row.last_used_at = now
         db.add(row)
         db.commit()
@@ -144,12 +155,18 @@ def current_principal(request: Request) -> Principal:
     """FastAPI dependency: the authenticated caller, or 401."""
     secret = _bearer(request)
     engine: Engine = request.app.state.engine
-    found = None if secret is None else principal_for(engine, secret)
-    if found is None:
+    if secret is None:
         raise HTTPException(
             status.HTTP_401_UNAUTHORIZED,
             "authentication required: send 'Authorization: Bearer <token>' (POST "
             "/api/v1/auth/login gives one)",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+    found = authenticate(engine, secret)
+    if not isinstance(found, Principal):
+        raise HTTPException(
+            status.HTTP_401_UNAUTHORIZED,
+            f"authentication refused: {found}",
             headers={"WWW-Authenticate": "Bearer"},
         )
     return found

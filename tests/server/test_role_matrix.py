@@ -200,4 +200,7 @@ def test_logging_out_revokes_the_token(console):
     mine = {"Authorization": f"Bearer {token.json()['token']}"}
     assert client.get("/api/v1/auth/me", headers=mine).status_code == 200
     assert client.post("/api/v1/auth/logout", headers=mine).json()["revoked"]
-    assert client.get("/api/v1/auth/me", headers=mine).status_code == 401
+    refused = client.get("/api/v1/auth/me", headers=mine)
+    assert refused.status_code == 401 and "revoked" in refused.json()["detail"]
+    unknown = client.get("/api/v1/auth/me", headers={"Authorization": "Bearer cp_nothing"})
+    assert unknown.status_code == 401 and "not known" in unknown.json()["detail"]
