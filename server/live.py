@@ -8,7 +8,8 @@ it next sends), the events into a bounded queue (``queue_size``, oldest dropped 
 client never stalls the others or the broadcaster, and the counts of what it lost travel with
 its next telemetry message.
 
-Message (``kind: "telemetry"``): seq, t_s, session state, phase, flags by name, TCP pose,
+Message (``kind: "telemetry"``): seq, t_s, mono_s (the worker's host-monotonic time of the
+sample, for latency), session state, phase, flags by name, TCP pose,
 markers, target, commanded and measured wrench, e, e_n, e_p [m], θ [rad], F, F_c [N],
 |τ_c|/F_c [m], cycle and compute time [s]; NaN becomes null. Events (``kind: "event"``) carry
 the worker event's kind, message and data.

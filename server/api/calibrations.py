@@ -31,6 +31,7 @@ from pydantic import BaseModel, Field, field_validator
 from sqlmodel import Session, col, select
 
 from control import frames
+from control.calibration import single_sample_calibration
 from control.errors import InvalidInput
 from control.link import WorkerLink
 from control.telemetry import Flag
@@ -130,10 +131,15 @@ def single_sample_from_rows(rows: np.ndarray, installation: Installation) -> dic
         raise Conflict("the coil marker is not visible in a fresh tracker frame: clear its view")
     T_base_tool = frames.ur_pose_to_matrix(last["tcp_pose"], "tcp_pose")
     T_cam_marker = _marker_matrix(np.asarray(last["coil_marker"], dtype=float))
-    T_base_cam = T_base_tool @ installation.T_tool_marker @ frames.invert(T_cam_marker)
+    made = single_sample_calibration(
+        T_base_tool @ installation.T_tool_flange,
+        installation.T_flange_tool,
+        T_cam_marker,
+        frames.invert(installation.T_tool_marker),
+    )
     return {
         "matrices": {
-            "T_base_cam": frames.validate_transform(T_base_cam, "T_base_cam").tolist(),
+            "T_base_cam": made.T_base_cam.tolist(),
             "T_tool_marker": installation.T_tool_marker.tolist(),
         },
         "samples": [
