@@ -15,18 +15,18 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, HTTPException, Query, Request, status
+from fastapi import APIRouter, HTTPException, Query, Request, status
 from pydantic import BaseModel, Field
 from sqlmodel import Session, col, select
 
 from control.errors import InvalidInput
-from server.auth import LOGIN_TOKEN_NAME, Principal, add_user, require
+from server.api.params import Admin, RowId, RowIdField, RowIdQuery
+from server.auth import LOGIN_TOKEN_NAME, Principal, add_user
 from server.db.events import verify_chain
 from server.db.models import ApiToken, EventLog, Role, User
 from server.security import new_token
 
 router = APIRouter(prefix="/api/v1", tags=["admin"])
-Admin = Annotated[Principal, Depends(require([Role.ADMIN]))]
 
 
 class NewUser(BaseModel):
@@ -40,7 +40,7 @@ class NewUser(BaseModel):
 class NewApiToken(BaseModel):
     """An API token to make for a user (usually an integration)."""
 
-    user_id: int = Field(ge=1)
+    user_id: RowIdField
     name: str = Field(min_length=1, max_length=48, examples=["hospital-ris"])
 
 
@@ -83,13 +83,13 @@ def _set_disabled(request: Request, admin: Principal, user_id: int, disabled: bo
 
 
 @router.post("/users/{user_id}/disable")
-def disable_user(user_id: int, request: Request, admin: Admin) -> dict[str, Any]:
+def disable_user(user_id: RowId, request: Request, admin: Admin) -> dict[str, Any]:
     """Disable a user: no login, every token refused."""
     return _user_view(_set_disabled(request, admin, user_id, True))
 
 
 @router.post("/users/{user_id}/enable")
-def enable_user(user_id: int, request: Request, admin: Admin) -> dict[str, Any]:
+def enable_user(user_id: RowId, request: Request, admin: Admin) -> dict[str, Any]:
     """Enable a disabled user again."""
     return _user_view(_set_disabled(request, admin, user_id, False))
 
@@ -138,7 +138,7 @@ def list_tokens(request: Request, admin: Admin) -> list[dict[str, Any]]:
 
 
 @router.delete("/tokens/{token_id}")
-def revoke_token(token_id: int, request: Request, admin: Admin) -> dict[str, Any]:
+def revoke_token(token_id: RowId, request: Request, admin: Admin) -> dict[str, Any]:
     """Revoke a token: it is refused from now on."""
     with Session(request.app.state.engine) as db:
         token = db.get(ApiToken, token_id)
@@ -168,7 +168,7 @@ def audit_log(
     request: Request,
     admin: Admin,
     kind_prefix: Annotated[str, Query(max_length=64)] = "",
-    before_id: Annotated[int | None, Query(ge=1)] = None,
+    before_id: RowIdQuery = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 200,
 ) -> list[dict[str, Any]]:
     """The audit and event log, newest first (``before_id`` pages back)."""

@@ -26,7 +26,7 @@ from datetime import timedelta
 from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, Depends, Query, Request, status
+from fastapi import APIRouter, Query, Request, status
 from pydantic import BaseModel, Field, field_validator
 from sqlmodel import Session, col, select
 
@@ -35,15 +35,15 @@ from control.calibration import single_sample_calibration
 from control.errors import InvalidInput
 from control.link import WorkerLink
 from control.telemetry import Flag
-from server.auth import CurrentPrincipal, Principal, require
+from server.api.params import Operator, RowId
+from server.auth import CurrentPrincipal, Principal
 from server.calibration_runs import CalibrationRuns
 from server.db.events import append_event
-from server.db.models import Calibration, CalibrationStatus, Role, utc_now
+from server.db.models import Calibration, CalibrationStatus, utc_now
 from server.installation import Installation
 from server.treatments import Conflict, NotFound
 
 router = APIRouter(prefix="/api/v1/calibrations", tags=["calibrations"])
-Operator = Annotated[Principal, Depends(require([Role.ADMIN, Role.OPERATOR]))]
 
 STILL_WINDOW_S = 0.5
 """The robot must have been at rest this long before a single sample [s]."""
@@ -236,7 +236,7 @@ def start_multi_pose(body: MultiPoseRequest, request: Request, user: Operator) -
 
 
 @router.get("/runs/{run_id}")
-def get_run(run_id: int, request: Request, user: CurrentPrincipal) -> dict[str, Any]:
+def get_run(run_id: RowId, request: Request, user: CurrentPrincipal) -> dict[str, Any]:
     """A calibration run's progress (stage, pose k of n, samples, skipped poses, and the stored
     calibration's id with per-pose residuals once solved)."""
     runs: CalibrationRuns = request.app.state.calibration_runs
@@ -267,7 +267,7 @@ def _calibration(db: Session, calibration_id: int) -> Calibration:
 
 @router.post("/{calibration_id}/accept")
 def accept(
-    calibration_id: int, request: Request, user: Operator, body: Acceptance | None = None
+    calibration_id: RowId, request: Request, user: Operator, body: Acceptance | None = None
 ) -> dict[str, Any]:
     """Accept a pending calibration; the one accepted before is retired."""
     hours = (body or Acceptance()).valid_hours
@@ -299,7 +299,7 @@ def accept(
 
 
 @router.post("/{calibration_id}/reject")
-def reject(calibration_id: int, request: Request, user: Operator) -> dict[str, Any]:
+def reject(calibration_id: RowId, request: Request, user: Operator) -> dict[str, Any]:
     """Reject a pending or accepted calibration (it can no longer be used)."""
     with Session(request.app.state.engine) as db:
         row = _calibration(db, calibration_id)
@@ -334,7 +334,7 @@ def list_calibrations(
 
 @router.get("/{calibration_id}")
 def get_calibration(
-    calibration_id: int, request: Request, user: CurrentPrincipal
+    calibration_id: RowId, request: Request, user: CurrentPrincipal
 ) -> dict[str, Any]:
     """One calibration, or 404."""
     with Session(request.app.state.engine) as db:

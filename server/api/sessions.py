@@ -26,23 +26,22 @@ from dataclasses import asdict
 from datetime import datetime
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, Query, Request, status
+from fastapi import APIRouter, Query, Request, status
 from pydantic import BaseModel, Field
 from sqlmodel import Session, col, select
 
 from control import session as sm
 from control.link import WorkerLink
 from control.telemetry import Flag
-from server.auth import CurrentPrincipal, Principal, require
+from server.api.params import Operator, RowId, RowIdField, RowIdQuery, Writer
+from server.auth import CurrentPrincipal
 from server.control_lock import ControlLock
 from server.db.events import append_event
-from server.db.models import Calibration, Registration, Role, Subject, Target, TreatmentSession
+from server.db.models import Calibration, Registration, Subject, Target, TreatmentSession
 from server.live import json_safe, row_message
 from server.treatments import Conflict, NotFound, TreatmentRunner
 
 router = APIRouter(prefix="/api/v1", tags=["sessions"])
-Creator = Annotated[Principal, Depends(require([Role.ADMIN, Role.OPERATOR, Role.INTEGRATION]))]
-Operator = Annotated[Principal, Depends(require([Role.ADMIN, Role.OPERATOR]))]
 
 
 def session_view(row: TreatmentSession) -> dict[str, Any]:
@@ -70,16 +69,16 @@ def session_view(row: TreatmentSession) -> dict[str, Any]:
 class SessionChoice(BaseModel):
     """What a session uses (any may be chosen later)."""
 
-    calibration_id: int | None = Field(default=None, ge=1)
-    registration_id: int | None = Field(default=None, ge=1)
-    target_id: int | None = Field(default=None, ge=1)
+    calibration_id: RowIdField | None = None
+    registration_id: RowIdField | None = None
+    target_id: RowIdField | None = None
     notes: str | None = Field(default=None, max_length=4000)
 
 
 class NewSession(SessionChoice):
     """A treatment session for a subject."""
 
-    subject_id: int = Field(ge=1, examples=[1])
+    subject_id: RowIdField
 
 
 def _check_choice(db: Session, subject_id: int, body: SessionChoice) -> None:
@@ -105,7 +104,7 @@ def _runner(request: Request) -> TreatmentRunner:
 
 
 @router.post("/sessions", status_code=status.HTTP_201_CREATED)
-def create_session(body: NewSession, request: Request, user: Creator) -> dict[str, Any]:
+def create_session(body: NewSession, request: Request, user: Writer) -> dict[str, Any]:
     """A new treatment session (state idle until planned)."""
     with Session(request.app.state.engine) as db:
         if db.get(Subject, body.subject_id) is None:
@@ -135,7 +134,7 @@ def create_session(body: NewSession, request: Request, user: Creator) -> dict[st
 
 @router.patch("/sessions/{session_id}")
 def change_session(
-    session_id: int, body: SessionChoice, request: Request, user: Operator
+    session_id: RowId, body: SessionChoice, request: Request, user: Operator
 ) -> dict[str, Any]:
     """Choose the calibration, registration or target (not while on the robot)."""
     if _runner(request).active == session_id:
@@ -164,7 +163,7 @@ def change_session(
 def list_sessions(
     request: Request,
     user: CurrentPrincipal,
-    subject_id: Annotated[int | None, Query(ge=1)] = None,
+    subject_id: RowIdQuery = None,
     outcome: Annotated[str | None, Query(max_length=32)] = None,
     created_after: datetime | None = None,
     created_before: datetime | None = None,
@@ -185,7 +184,7 @@ def list_sessions(
 
 
 @router.get("/sessions/{session_id}")
-def get_session(session_id: int, request: Request, user: CurrentPrincipal) -> dict[str, Any]:
+def get_session(session_id: RowId, request: Request, user: CurrentPrincipal) -> dict[str, Any]:
     """One session, or 404."""
     with Session(request.app.state.engine) as db:
         row = db.get(TreatmentSession, session_id)
@@ -206,7 +205,7 @@ class PlanRequest(BaseModel):
 
 @router.post("/sessions/{session_id}/plan")
 def plan(
-    session_id: int, request: Request, user: Operator, body: PlanRequest | None = None
+    session_id: RowId, request: Request, user: Operator, body: PlanRequest | None = None
 ) -> dict[str, Any]:
     """Bind the session to the robot and get the plan's preview (confirm it next)."""
     choice = body or PlanRequest()
@@ -216,12 +215,12 @@ def plan(
 class ConfirmRequest(BaseModel):
     """The preview the operator saw."""
 
-    plan_id: int = Field(ge=1, examples=[1])
+    plan_id: RowIdField
 
 
 @router.post("/sessions/{session_id}/confirm")
 def confirm(
-    session_id: int, body: ConfirmRequest, request: Request, user: Operator
+    session_id: RowId, body: ConfirmRequest, request: Request, user: Operator
 ) -> dict[str, Any]:
     """Confirm the previewed plan: the robot starts its approach."""
     return _runner(request).confirm(session_id, user, body.plan_id)
@@ -239,7 +238,7 @@ _COMMANDS: dict[str, type[sm.Event]] = {
 
 
 def _command_route(name: str, kind: type[sm.Event]) -> None:
-    def send(session_id: int, request: Request, user: Operator) -> dict[str, Any]:
+    def send(session_id: RowId, request: Request, user: Operator) -> dict[str, Any]:
         return _runner(request).command(session_id, user, kind())
 
     send.__name__ = f"session_{name}"
@@ -259,7 +258,7 @@ class AbortRequest(BaseModel):
 
 @router.post("/sessions/{session_id}/abort")
 def abort(
-    session_id: int, request: Request, user: Operator, body: AbortRequest | None = None
+    session_id: RowId, request: Request, user: Operator, body: AbortRequest | None = None
 ) -> dict[str, Any]:
     """Stop the robot (if this session is on it) and end the session as aborted."""
     reason = (body or AbortRequest()).reason

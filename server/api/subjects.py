@@ -13,19 +13,18 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, HTTPException, Query, Request, status
+from fastapi import APIRouter, HTTPException, Query, Request, status
 from pydantic import BaseModel, Field, field_validator
 from sqlalchemy.exc import IntegrityError
 from sqlmodel import Session, col, select
 
 from control.errors import InvalidInput
-from server.auth import CurrentPrincipal, Principal, require
+from server.api.params import Operator, RowId, Writer
+from server.auth import CurrentPrincipal
 from server.db.events import append_event
-from server.db.models import Role, Subject
+from server.db.models import Subject
 
 router = APIRouter(prefix="/api/v1/subjects", tags=["subjects"])
-Writer = Annotated[Principal, Depends(require([Role.ADMIN, Role.OPERATOR, Role.INTEGRATION]))]
-Editor = Annotated[Principal, Depends(require([Role.ADMIN, Role.OPERATOR]))]
 
 CODE_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_-]{0,31}$"
 MEASUREMENT_RANGE_M = (0.05, 1.0)
@@ -116,7 +115,7 @@ def list_subjects(
 
 
 @router.get("/{subject_id}")
-def get_subject(subject_id: int, request: Request, user: CurrentPrincipal) -> dict[str, Any]:
+def get_subject(subject_id: RowId, request: Request, user: CurrentPrincipal) -> dict[str, Any]:
     """One subject, or 404."""
     with Session(request.app.state.engine) as db:
         subject = db.get(Subject, subject_id)
@@ -127,7 +126,7 @@ def get_subject(subject_id: int, request: Request, user: CurrentPrincipal) -> di
 
 @router.patch("/{subject_id}")
 def change_subject(
-    subject_id: int, body: SubjectChange, request: Request, user: Editor
+    subject_id: RowId, body: SubjectChange, request: Request, user: Operator
 ) -> dict[str, Any]:
     """Change measurements or notes; logged with the user."""
     with Session(request.app.state.engine) as db:
