@@ -16,6 +16,7 @@ request revoked it (``POST /auth/logout``, ``DELETE /tokens/{id}``).
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -85,8 +86,6 @@ schema = schemathesis.openapi.from_dict(_openapi())
 
 def _has_message(status: int, body: bytes) -> str | None:
     """Why a 4xx body does not say what was wrong, or None when it does."""
-    import json  # noqa: PLC0415 (only for the check)
-
     try:
         data = json.loads(body)
     except ValueError:
@@ -94,8 +93,10 @@ def _has_message(status: int, body: bytes) -> str | None:
     detail = data.get("detail") if isinstance(data, dict) else None
     if isinstance(detail, str) and detail.strip():
         return None
-    if isinstance(detail, list) and detail and all(
-        isinstance(item, dict) and str(item.get("msg", "")).strip() for item in detail
+    if (
+        isinstance(detail, list)
+        and detail
+        and all(isinstance(item, dict) and str(item.get("msg", "")).strip() for item in detail)
     ):
         return None
     return f"{status} without a detail message: {body[:200]!r}"
