@@ -91,13 +91,13 @@ def _models() -> dict[str, type[BaseModel]]:
 
 
 def _cases() -> list[tuple[str, tuple[str, ...], object]]:
-    bodies = set()
+    bodies: set[str] = set()
     for operations in SPEC["paths"].values():
         for operation in operations.values():
             if "requestBody" in operation:
                 _referenced(operation["requestBody"], bodies)
     models = _models()
-    cases = []
+    cases: list[tuple[str, tuple[str, ...], object]] = []
     for name in sorted(bodies):
         if name not in models:  # enums (Role) are components too
             assert "enum" in COMPONENTS[name], name
