@@ -22,6 +22,16 @@ its caller:
   returned; from then on only the stops (:meth:`~URRobot.force_mode_stop`,
   :meth:`~URRobot.speed_stop`, :meth:`~URRobot.stop_l`) are still sent, everything else
   returns ``False`` without a call until :meth:`~URRobot.reconnect` succeeds.
+* **Watchdog keeper**: the watchdog runs from the moment ``setWatchdog`` returns, and the
+  owner's first period may come much later (the worker still builds its tracker; a loaded
+  machine): at 50 Hz the UR emulator stopped the program 22 ms after connect. So after
+  :meth:`~URRobot.connect`, :meth:`~URRobot.reupload_script` and :meth:`~URRobot.reconnect`
+  a thread kicks the watchdog (``kickWatchdog`` at 4× its frequency) until the owner's next
+  binding call: any command or stop, :meth:`~URRobot.init_period`, a re-upload, a
+  reconnect or :meth:`~URRobot.close` stops and joins it first, so the bindings are never
+  called from two threads at once (reads go through the receive interface meanwhile). No
+  motion has been commanded while it runs; a kick refused or raising ends it (the next
+  status shows why). From the owner's first command on, the watchdog guards the owner.
 * **Settings gate**: whenever the backend sees that the control script may have restarted
   without it (program not running, an interface disconnected, no new RTDE data, a binding
   exception; ur_rtde's own reconnect after a socket error re-uploads its script),
@@ -59,6 +69,7 @@ import enum
 import logging
 import math
 import socket
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -88,6 +99,14 @@ SERVO_GAIN_RANGE = (100.0, 2000.0)
 """ur_rtde's range for the servo gain."""
 UR_PORTS = ((29999, "dashboard"), (30004, "RTDE"), (30003, "script"))
 """The controller ports RTDEControlInterface opens (UR-RTDE.md), probed before connecting."""
+KEEPER_KICKS_PER_WATCHDOG_PERIOD = 4
+"""The watchdog keeper kicks this many times per watchdog period (module docstring)."""
+PROGRAM_START_TIMEOUT_S = 5.0
+"""[s] how long :meth:`URRobot.reupload_script` waits for the re-uploaded program to run
+before applying the settings (ur_rtde's reuploadScript returns as soon as the script is
+sent)."""
+_KEEPER_JOIN_S = 2.0
+"""[s] how long a hand-over waits for the keeper's kick in progress (kicks do not block)."""
 
 
 class ControlFlag(enum.IntFlag):
@@ -431,6 +450,40 @@ def status_changes(previous: RobotStatus, current: RobotStatus) -> tuple[RobotEv
 # --------------------------------------------------------------------------- the robot
 
 
+class _WatchdogKeeper:
+    """Kicks the watchdog from its own thread until :meth:`stop` (module docstring)."""
+
+    def __init__(self, control: ControlInterface, period_s: float) -> None:
+        self._stop = threading.Event()
+        self._thread = threading.Thread(
+            target=self._run, args=(control, period_s), name="ur-watchdog-keeper", daemon=True
+        )
+        self._thread.start()
+
+    def _run(self, control: ControlInterface, period_s: float) -> None:
+        while not self._stop.is_set():
+            try:
+                ok = control.kickWatchdog()
+            except Exception as exc:
+                _log.warning(
+                    "watchdog keeper: kickWatchdog raised %s: %s; keeper stopped",
+                    type(exc).__name__,
+                    exc,
+                )
+                return
+            if ok is not True:
+                _log.warning("watchdog keeper: kickWatchdog returned %r; keeper stopped", ok)
+                return
+            self._stop.wait(period_s)
+
+    def stop(self) -> None:
+        """Stop kicking; returns once no kick is in progress."""
+        self._stop.set()
+        self._thread.join(_KEEPER_JOIN_S)
+        if self._thread.is_alive():
+            _log.error("the watchdog keeper did not stop within %g s", _KEEPER_JOIN_S)
+
+
 class _LinkLost(Exception):
     """Internal: a binding call raised; the link is already marked down."""
 
@@ -445,6 +498,10 @@ class URRobot:
         interfaces: ``(config, flags) -> (control, receive)``; default
             :func:`rtde_interfaces` (the real ur_rtde). Tests pass a recording fake.
         clock: monotonic clock [s] used only for the freshness of RTDE data.
+        watchdog_keeper: kick the watchdog from a thread between connect (re-upload,
+            reconnect) and the owner's first call (module docstring). None (default): on
+            with the real ur_rtde, off with injected ``interfaces`` (a recording fake then
+            sees only the owner's calls, in order).
     """
 
     def __init__(
@@ -453,6 +510,7 @@ class URRobot:
         *,
         interfaces: InterfaceFactory | None = None,
         clock: Callable[[], float] = time.monotonic,
+        watchdog_keeper: bool | None = None,
     ) -> None:
         if not isinstance(config, URConfig):
             raise InvalidInput(f"config must be a URConfig, got {type(config).__name__}")
@@ -474,6 +532,8 @@ class URRobot:
         self._reported_unrecognised: tuple[str, ...] = ()
         self._reference = _NOMINAL
         self._was_connected = True
+        self._use_keeper = interfaces is None if watchdog_keeper is None else watchdog_keeper
+        self._keeper: _WatchdogKeeper | None = None
 
     @classmethod
     def open(
@@ -482,9 +542,10 @@ class URRobot:
         *,
         interfaces: InterfaceFactory | None = None,
         clock: Callable[[], float] = time.monotonic,
+        watchdog_keeper: bool | None = None,
     ) -> URRobot:
         """A connected robot (:meth:`connect` called); usable as ``with URRobot.open(c) as r``."""
-        robot = cls(config, interfaces=interfaces, clock=clock)
+        robot = cls(config, interfaces=interfaces, clock=clock, watchdog_keeper=watchdog_keeper)
         robot.connect()
         return robot
 
@@ -516,12 +577,20 @@ class URRobot:
         """Damping, gain scaling and watchdog are known to be applied to the running script."""
         return self._settings_confirmed
 
+    @property
+    def keeping_watchdog(self) -> bool:
+        """The watchdog keeper runs (connected, no call from the owner since; module
+        docstring)."""
+        return self._keeper is not None
+
     def connect(self) -> None:
         """Connect both interfaces (the control interface uploads its script), then apply
         damping, gain scaling and the watchdog (blocking, seconds).
 
-        From the moment this returns the watchdog runs: a command or
-        :meth:`kick_watchdog` must reach the robot at ≥ ``watchdog_min_frequency_hz``.
+        From the moment this returns the watchdog runs; the watchdog keeper kicks it until
+        the owner's first command or :meth:`init_period` (module docstring), from then on a
+        command or :meth:`kick_watchdog` must reach the robot at ≥
+        ``watchdog_min_frequency_hz``.
 
         Raises:
             RobotUnavailable: the robot is unreachable, ur_rtde could not connect (e.g.
@@ -570,6 +639,7 @@ class URRobot:
                 again), or called before :meth:`connect`.
         """
         call = "reuploadScript"
+        self._hand_over()
         control = self._connected_control(call)
         if control is None:
             return False
@@ -577,6 +647,7 @@ class URRobot:
             return self._refuse(call, f"the link is down ({self._link_error}); reconnect()")
         if not self._check(call, self._invoke(call, control.reuploadScript)):
             return False
+        self._await_program()
         self._apply_settings(control, call)
         return True
 
@@ -592,6 +663,7 @@ class URRobot:
             RobotUnavailable: a setting was refused after reconnecting (the script is
                 stopped), or called before :meth:`connect`.
         """
+        self._hand_over()
         control = self._connected_control("reconnect")
         if control is None:
             return False
@@ -872,6 +944,7 @@ class URRobot:
         Raises:
             RobotUnavailable: called before :meth:`connect`, or the binding failed.
         """
+        self._hand_over()
         control = self._require_control("initPeriod")
         try:
             start = control.initPeriod()
@@ -902,6 +975,7 @@ class URRobot:
         if an earlier one fails (each failure logged); safe to call twice."""
         if self._closed:
             return
+        self._hand_over()
         self._closed = True
         self._settings_confirmed = False
         control, receive = self._control, self._receive
@@ -910,6 +984,38 @@ class URRobot:
             _log.info("closed the connection to the UR controller at %s", self._config.host)
 
     # ------------------------------------------------------------------ internals
+
+    def _await_program(self) -> None:
+        """Wait until RTDE reports the runtime state PLAYING (at most
+        :data:`PROGRAM_START_TIMEOUT_S`): ur_rtde 1.6.5's reuploadScript returns once the
+        script is sent, and a command before the program runs is refused (found with the UR
+        emulator). On timeout the settings are applied anyway and their refusal raises."""
+        receive = self._receive
+        if receive is None:
+            return
+        deadline = time.monotonic() + PROGRAM_START_TIMEOUT_S
+        while True:
+            try:
+                state = receive.getRuntimeState()
+            except Exception as exc:
+                self._mark_lost("getRuntimeState", exc)
+                return
+            if state == RuntimeState.PLAYING:
+                return
+            if time.monotonic() > deadline:
+                _log.warning(
+                    "the re-uploaded program did not run within %g s (runtime state %r)",
+                    PROGRAM_START_TIMEOUT_S,
+                    state,
+                )
+                return
+            time.sleep(self._config.period_s)
+
+    def _hand_over(self) -> None:
+        """The owner calls the bindings: stop the watchdog keeper first (module docstring)."""
+        keeper, self._keeper = self._keeper, None
+        if keeper is not None:
+            keeper.stop()
 
     def _require_control(self, call: str) -> ControlInterface:
         if self._control is None:
@@ -954,6 +1060,9 @@ class URRobot:
             raise RobotUnavailable(message)
         self._settings_confirmed = True
         self._logged.clear()
+        if self._use_keeper:
+            period_s = 1.0 / (KEEPER_KICKS_PER_WATCHDOG_PERIOD * self._watchdog_hz)
+            self._keeper = _WatchdogKeeper(control, period_s)
         _log.info(
             "after %s: force-mode damping %g, gain scaling %g, watchdog %g Hz",
             after,
@@ -1043,6 +1152,7 @@ class URRobot:
         returns_none: bool = False,
     ) -> bool:
         """One command: gate, call, check (module docstring)."""
+        self._hand_over()
         control = self._connected_control(call)
         if control is None:
             return False

@@ -1,13 +1,20 @@
 """``python -m sim.ur_emulator``: a standalone emulated UR controller with the twin behind it.
 
-Serves the dashboard (29999), script (30003) and RTDE (30004) ports on ``--host`` until
-interrupted (SIGINT or SIGTERM); any ur_rtde 1.6.5 program can connect to it.
+Serves the dashboard (29999), script (30003) and RTDE (30004) ports and the twin's tracker
+over OpenIGTLink (``--igtl-port``, 18944) on ``--host`` until interrupted (SIGINT or
+SIGTERM); any ur_rtde 1.6.5 program and any OpenIGTLink client can connect to it.
+
+``--twin-pickle FILE`` loads the full :class:`~sim.twin.TwinParams` from a pickle written by
+:class:`sim.ur_emulator.process.EmulatorProcess` (trusted input: load only a file your own
+process wrote; unpickling runs code). Without it the twin is the default one with ``--seed``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
+import pickle
 import signal
 import sys
 from collections.abc import Sequence
@@ -34,7 +41,27 @@ def build_parser() -> argparse.ArgumentParser:
         default=EmulatorConfig.polyscope_version,
         help="reported PolyScope version major.minor.bugfix.build (default %(default)s)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="twin seed (F/T and tracker errors)")
+    parser.add_argument(
+        "--seed", type=int, default=None, help="twin seed (F/T and tracker errors; default 0)"
+    )
+    parser.add_argument(
+        "--twin-pickle",
+        type=Path,
+        default=None,
+        help="pickled TwinParams written by EmulatorProcess (trusted file only); --seed "
+        "replaces its seed when given",
+    )
+    parser.add_argument(
+        "--igtl-port",
+        type=int,
+        default=18944,
+        help="OpenIGTLink port of the twin's tracker (default %(default)s; 0: none)",
+    )
+    parser.add_argument(
+        "--publish-truth",
+        action="store_true",
+        help="also send the twin's true marker poses (simulator-only OpenIGTLink devices)",
+    )
     parser.add_argument(
         "--capture-dir",
         type=Path,
@@ -55,11 +82,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
+        twin = _twin_params(args.twin_pickle, args.seed)
         config = EmulatorConfig(
             host=args.host,
             polyscope_version=args.polyscope_version,
-            twin=TwinParams(seed=args.seed),
+            twin=twin,
             capture_dir=args.capture_dir,
+            igtl_port=args.igtl_port or None,
+            publish_truth=args.publish_truth,
         )
         emulator = UREmulator(config)
         emulator.start()
@@ -74,6 +104,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _stop)
     emulator.serve()
     return 0
+
+
+def _twin_params(path: Path | None, seed: int | None) -> TwinParams:
+    """The twin's parameters: from the pickle (``seed`` replacing its seed unless None), or
+    the default twin with ``seed`` (default 0).
+
+    Raises:
+        InvalidInput: the file cannot be read or holds no TwinParams.
+    """
+    if path is None:
+        return TwinParams(seed=0 if seed is None else seed)
+    try:
+        with path.open("rb") as source:
+            params = pickle.load(source)
+    except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError) as exc:
+        raise InvalidInput(f"--twin-pickle {path}: cannot load TwinParams: {exc}") from exc
+    if not isinstance(params, TwinParams):
+        raise InvalidInput(
+            f"--twin-pickle {path} must hold a TwinParams, got {type(params).__name__}"
+        )
+    return params if seed is None else dataclasses.replace(params, seed=seed)
 
 
 if __name__ == "__main__":

@@ -18,6 +18,9 @@ PROGRAM_NAME = "rtde_control"
 """The name of the program ur_rtde uploads (``def rtde_control():``)."""
 
 
+_EMERGENCY_STOPS = ("ROBOT_EMERGENCY_STOP", "SYSTEM_EMERGENCY_STOP")
+
+
 class DashboardAction(enum.Enum):
     """A controller change requested on the dashboard."""
 
@@ -96,12 +99,14 @@ def reply(line: str, view: DashboardView) -> tuple[str, DashboardAction | None]:
             "of protective stop before unlocking",
             None,
         )
+    if key in ("power on", "brake release") and view.safety_mode in _EMERGENCY_STOPS:
+        return f"Failed to execute: {key} (emergency stop pressed: release it first)", None
     if key in simple:
         return simple[key]
     if key == "stop":
-        if view.program_running:
-            return "Stopped", DashboardAction.STOP
-        return "Failed to execute: stop", None
+        # "Stopped" also with nothing running: ur_rtde 1.6.5's reuploadScript sends
+        # stopScript, then this, and raises on any other reply (unverified on a UR).
+        return "Stopped", DashboardAction.STOP if view.program_running else None
     if key == "pause":
         if view.program_running:
             return "Pausing program", DashboardAction.PAUSE

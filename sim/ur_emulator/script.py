@@ -33,7 +33,7 @@ from __future__ import annotations
 import logging
 import math
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -185,6 +185,10 @@ class ScriptMachine:
             accepts only this one).
         payload_kg: the coil's mass [kg] (setPayload warns about another one).
         ur5e: the arm's kinematics (getInverseKinematics).
+        watchdog_clock: the clock [s] the watchdog measures silence on; default the twin's
+            time. The emulator passes the wall clock (a controller's watchdog runs in real
+            time; the twin's time runs faster while it catches up after a late period, which
+            would fire the watchdog on a client that kicks in time).
     """
 
     def __init__(
@@ -195,8 +199,10 @@ class ScriptMachine:
         tcp_offset: FloatArray,
         payload_kg: float,
         ur5e: UR5eParams,
+        watchdog_clock: Callable[[], float] | None = None,
     ) -> None:
         self._robot = robot
+        self._now = robot.init_period if watchdog_clock is None else watchdog_clock
         self._offset = program.offset
         self._tcp_offset = np.array(tcp_offset, dtype=np.float64)
         self._T_flange_tcp = frames.ur_pose_to_matrix(self._tcp_offset, "tcp_offset")
@@ -212,7 +218,7 @@ class ScriptMachine:
         self._async_id = 0
         self._watchdog_s = math.inf
         self._last_update = -1
-        self._last_kick_s = robot.init_period()
+        self._last_kick_s = self._now()
         self._warned: set[str] = set()
         self._write_async_progress(_ASYNC_FINISHED)
         self._ints[0] = 1  # signal_ready
@@ -256,7 +262,7 @@ class ScriptMachine:
         if not self._running:
             return
         robot = self._robot
-        now = robot.init_period()
+        now = self._now()
         if robot.status().runtime_state is not RuntimeState.PLAYING:
             self._running = False
             self._stop_reason = robot.stop_reason or robot.last_error
@@ -283,7 +289,7 @@ class ScriptMachine:
             self._executing = True
             blocking = self._process(cmd, inputs)
             if blocking:
-                self._last_kick_s = robot.init_period()
+                self._last_kick_s = self._now()
             if self._running and cmd != 255:
                 self._ints[0] = 2
 

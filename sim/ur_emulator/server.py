@@ -26,6 +26,7 @@ import struct
 import threading
 import time
 from collections.abc import Callable
+from concurrent import futures
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -35,7 +36,8 @@ from control import frames
 from control.errors import InvalidInput
 from control.robot.protocol import RuntimeState, SafetyMode
 from sim.twin import Twin, TwinParams
-from sim.ur_emulator import dashboard, rtde
+from sim.ur_emulator import dashboard, extensions, igtl, rtde
+from sim.ur_emulator.extensions import Extension, ExtensionKind
 from sim.ur_emulator.script import ScriptMachine, parse_program
 
 _log = logging.getLogger(__name__)
@@ -48,6 +50,9 @@ MAX_LAG_S = 0.1
 """[s] a twin behind the wall clock by up to this runs periods back to back to catch up; by
 more, its clock is re-anchored (a slip, logged). A loaded machine (other processes on the
 cores) delays single periods; catching up keeps the average rate at 500 Hz."""
+EXTENSION_TIMEOUT_S = 10.0
+"""[s] how long a ``coilpilot ...`` dashboard command waits for the control loop (which runs
+queued actions between commands: a blocking move finishes first)."""
 
 
 @dataclass(frozen=True)
@@ -64,6 +69,10 @@ class EmulatorConfig:
             received on the script port (``program.script``) and appends every RTDE recipe
             requested (``recipes.txt``, lines ``outputs <names>`` / ``inputs <names>``): the
             conformance test reads what ur_rtde sends. None: nothing written.
+        igtl_port: TCP port of the OpenIGTLink server streaming the twin's tracker frames
+            (:mod:`sim.ur_emulator.igtl`), default 18944; None: no OpenIGTLink server.
+        publish_truth: also send the twin's true marker poses as the simulator-only
+            OpenIGTLink devices ``igtl.TRUTH_DEVICES`` (experiments' ground truth).
     """
 
     host: str = "127.0.0.2"
@@ -71,6 +80,8 @@ class EmulatorConfig:
     serial_number: str = "20235500001"
     twin: TwinParams = field(default_factory=TwinParams)
     capture_dir: Path | None = None
+    igtl_port: int | None = igtl.IGTL_PORT
+    publish_truth: bool = False
 
     def __post_init__(self) -> None:
         try:
@@ -84,6 +95,17 @@ class EmulatorConfig:
             raise InvalidInput(
                 "EmulatorConfig.polyscope_version must be major.minor.bugfix.build "
                 f"(e.g. 5.11.1.108318), got {self.polyscope_version!r}"
+            )
+        port = self.igtl_port
+        if port is not None and (
+            isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65535
+        ):
+            raise InvalidInput(
+                f"EmulatorConfig.igtl_port must be an int in [1, 65535] or None, got {port!r}"
+            )
+        if port in (DASHBOARD_PORT, SCRIPT_PORT, RTDE_PORT):
+            raise InvalidInput(
+                f"EmulatorConfig.igtl_port {port} is one of the UR ports (29999, 30003, 30004)"
             )
 
     @property
@@ -113,6 +135,7 @@ class _Shared:
         self.outputs: dict[str, object] = {}
         self.sequence = 0
         self.actions: list[Callable[[], None]] = []
+        self.rtde_sockets: set[socket.socket] = set()
         self.dashboard_view: dashboard.DashboardView | None = None
 
 
@@ -157,6 +180,14 @@ class UREmulator:
         self._slips = 0
         self._conn_ids = iter(range(1, 1 << 30))
         self._payload_kg = float(twin.model.body_mass[twin.handles.coil_body])
+        self._emergency_stop = False
+        self._igtl = (
+            None
+            if config.igtl_port is None
+            else igtl.TrackerStreamer(config.host, config.igtl_port)
+        )
+        self._igtl_epoch_s = time.time() - float(twin.data.time)
+        self._last_frame_number: int | None = None
         self._robot.add_physics_listener(self._on_physics_step)
         self._publish()
 
@@ -168,7 +199,7 @@ class UREmulator:
     # ------------------------------------------------------------------ lifecycle
 
     def start(self) -> None:
-        """Bind the three ports and start the accepting threads.
+        """Bind the three ports (and the OpenIGTLink port) and start the accepting threads.
 
         Raises:
             OSError: a port is in use or the address cannot be bound (call :meth:`stop` to
@@ -186,16 +217,24 @@ class UREmulator:
             server.bind((self._config.host, port))
             server.listen(8)
             servers.append((server, handler))
-        # All three listen before any is served: a client that reached one finds the others.
+        if self._igtl is not None:
+            self._igtl.start()
+        # All listen before any is served: a client that reached one finds the others.
         for server, handler in servers:
             self._spawn(self._accept, server, handler)
-        _log.info("UR emulator serving on %s (29999, 30003, 30004)", self._config.host)
+        _log.info(
+            "UR emulator serving on %s (29999, 30003, 30004; OpenIGTLink %s)",
+            self._config.host,
+            "off" if self._config.igtl_port is None else self._config.igtl_port,
+        )
 
     def stop(self) -> None:
         """Ask :meth:`serve` to return and close every socket."""
         self._stop.set()
         with self._shared.lock:
             self._shared.published.notify_all()
+        if self._igtl is not None:
+            self._igtl.stop()
         with self._sockets_lock:
             sockets = list(self._sockets)
         for sock in sockets:
@@ -245,7 +284,27 @@ class UREmulator:
         self._steps += 1
         if self._steps % self._steps_per_period == 0:
             self._publish()
+            self._stream_tracker()
             self._pace(t)
+
+    def _stream_tracker(self) -> None:
+        """Send a tracker frame the twin delivered since the last period (OpenIGTLink)."""
+        if self._igtl is None:
+            return
+        frame = self._twin.tracker.latest_frame()
+        if frame is None or frame.frame_number == self._last_frame_number:
+            return
+        self._last_frame_number = frame.frame_number
+        stamp = self._igtl_epoch_s + frame.t_tracker_s
+        messages = igtl.transform_messages(frame, stamp)
+        if self._config.publish_truth:
+            twin = self._twin
+            truth = {
+                "coil": twin.T_cam_base @ twin.T_base_flange() @ twin.params.T_flange_marker,
+                "head": twin.T_cam_base @ twin.T_base_head() @ twin.params.T_head_marker,
+            }
+            messages += igtl.truth_messages(truth, stamp)
+        self._igtl.publish(messages)
 
     def _pace(self, sim_s: float) -> None:
         """Hold twin time to the wall clock (also inside blocking commands): sleep until the
@@ -277,7 +336,7 @@ class UREmulator:
             and machine.running
             and status.runtime_state is RuntimeState.PLAYING
         )
-        safety = status.safety_mode
+        safety = SafetyMode.ROBOT_EMERGENCY_STOP if self._emergency_stop else status.safety_mode
         pose, speed = robot.tcp_pose().tolist(), robot.tcp_speed().tolist()
         q = robot.joint_positions().tolist()
         outputs: dict[str, object] = {
@@ -365,6 +424,7 @@ class UREmulator:
             tcp_offset=frames.matrix_to_ur_pose(scene.coil.T_flange_tool),
             payload_kg=self._payload_kg,
             ur5e=scene.ur5e,
+            watchdog_clock=time.monotonic,
         )
         self._program_running = True
         _log.info("program %s started (register offset %d)", program.name, program.offset)
@@ -385,6 +445,8 @@ class UREmulator:
         elif action is actions.POWER_OFF:
             self._stop_program("dashboard power off")
             self._robot_mode = RobotMode.POWER_OFF
+        elif action in (actions.POWER_ON, actions.BRAKE_RELEASE) and self._emergency_stop:
+            _log.warning("dashboard %s ignored: the emergency stop is pressed", action.value)
         elif action is actions.POWER_ON and self._robot_mode is RobotMode.POWER_OFF:
             self._robot_mode = RobotMode.IDLE
         elif action is actions.BRAKE_RELEASE and self._robot_mode is RobotMode.IDLE:
@@ -392,6 +454,71 @@ class UREmulator:
         elif action is actions.UNLOCK_PROTECTIVE_STOP and not self._robot.unlock_protective_stop():
             _log.warning("%s", self._robot.last_error)
         self._publish()
+
+    def _extension(self, command: Extension) -> str:
+        """Run an emulator-only command on the control loop; its reply line."""
+        kinds = ExtensionKind
+        kind = command.kind
+        if kind is kinds.STYLUS_HOLD:
+            try:
+                self._twin.hold_stylus(command.point)
+            except InvalidInput as exc:
+                return f"{extensions.ERROR}{exc}"
+            return f"{extensions.OK}stylus held on {command.point}"
+        if kind is kinds.STYLUS_RELEASE:
+            self._twin.release_stylus()
+            return f"{extensions.OK}stylus released"
+        if kind is kinds.PROTECTIVE_STOP:
+            if not self._robot.trigger_protective_stop():
+                return f"{extensions.ERROR}{self._robot.last_error}"
+            self._publish()
+            return f"{extensions.OK}protective stop triggered"
+        if kind is kinds.EMERGENCY_STOP:
+            self._emergency_stop = True
+            self._stop_program("emergency stop")
+            self._robot_mode = RobotMode.POWER_OFF
+            _log.warning("fault injected: emergency stop pressed (robot powered off)")
+            self._publish()
+            return f"{extensions.OK}emergency stop pressed"
+        if kind is kinds.EMERGENCY_STOP_RELEASE:
+            self._emergency_stop = False
+            self._publish()
+            return f"{extensions.OK}emergency stop released (power on, brake release, re-upload)"
+        if kind is kinds.DROP_RTDE:
+            with self._shared.lock:
+                dropped = list(self._shared.rtde_sockets)
+            for sock in dropped:
+                with contextlib.suppress(OSError):
+                    sock.shutdown(socket.SHUT_RDWR)
+            _log.warning("fault injected: %d RTDE connections dropped", len(dropped))
+            return f"{extensions.OK}{len(dropped)} RTDE connections dropped"
+        _log.warning("fault injected: control loop stalled for %d ms", command.stall_ms)
+        time.sleep(command.stall_ms / 1e3)
+        return f"{extensions.OK}control loop stalled for {command.stall_ms} ms"
+
+    def _run_extension(self, line: str) -> str:
+        """An emulator-only dashboard line: parse it, run it on the control loop, reply."""
+        command = extensions.parse(line)
+        if isinstance(command, str):
+            return command
+        result: futures.Future[str] = futures.Future()
+
+        def action() -> None:
+            try:
+                result.set_result(self._extension(command))
+            except Exception as exc:  # the reply names it; the control loop goes on
+                _log.exception("emulator command %r failed", line)
+                result.set_result(f"{extensions.ERROR}{type(exc).__name__}: {exc}")
+
+        self._queue(action)
+        timeout = EXTENSION_TIMEOUT_S + command.stall_ms / 1e3
+        try:
+            return result.result(timeout)
+        except futures.TimeoutError:
+            return (
+                f"{extensions.ERROR}the control loop did not run the command within "
+                f"{timeout:g} s (a blocking command still running?)"
+            )
 
     # ------------------------------------------------------------------ I/O threads
 
@@ -438,7 +565,11 @@ class UREmulator:
                     view = self._shared.dashboard_view
                 if view is None:
                     return
-                text, action = dashboard.reply(raw.decode("utf-8", "replace"), view)
+                line = raw.decode("utf-8", "replace")
+                if extensions.is_extension(line):
+                    conn.sendall((self._run_extension(line) + "\n").encode())
+                    continue
+                text, action = dashboard.reply(line, view)
                 conn.sendall((text + "\n").encode())
                 if action is dashboard.DashboardAction.CLOSE:
                     return
@@ -461,6 +592,8 @@ class UREmulator:
     def _serve_rtde(self, conn: socket.socket) -> None:
         reader = rtde.PacketReader()
         link = _RTDEConnection(conn, next(self._conn_ids))
+        with self._shared.lock:
+            self._shared.rtde_sockets.add(conn)
         self._spawn(self._rtde_sender, link)
         try:
             while True:
@@ -479,6 +612,7 @@ class UREmulator:
             link.closed.set()
             link.streaming.set()  # wakes the sender, which sees ``closed`` and returns
             with self._shared.lock:
+                self._shared.rtde_sockets.discard(conn)
                 owned = [k for k, v in self._shared.input_owner.items() if v == link.conn_id]
                 for name in owned:
                     del self._shared.input_owner[name]

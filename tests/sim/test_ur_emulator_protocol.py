@@ -92,12 +92,9 @@ def view(**changes: object) -> dashboard.DashboardView:
     return dataclasses.replace(base, **changes)  # type: ignore[arg-type]
 
 
-def test_dashboard_stop_stops_a_running_program_and_fails_without_one() -> None:
+def test_dashboard_stop_stops_a_running_program_and_answers_stopped_without_one() -> None:
     assert dashboard.reply("stop", view()) == ("Stopped", dashboard.DashboardAction.STOP)
-    assert dashboard.reply("stop", view(program_running=False)) == (
-        "Failed to execute: stop",
-        None,
-    )
+    assert dashboard.reply("stop", view(program_running=False)) == ("Stopped", None)
 
 
 def test_dashboard_unlock_is_refused_until_the_delay_has_passed() -> None:
