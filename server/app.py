@@ -30,11 +30,10 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
 
-from fastapi import FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect, status
+from fastapi import FastAPI, Request, WebSocket, WebSocketDisconnect
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, Field
 from sqlalchemy import Engine
 from sqlmodel import Session, col, select
 
@@ -43,14 +42,8 @@ from control.link import CommandRefused, LinkConfig, WorkerBusy, WorkerLink, Wor
 from control.session import IllegalTransition
 from server import backends, installation
 from server.api import admin, calibrations, navigation, review, sessions, subjects
-from server.auth import (
-    LOGIN_TOKEN_LIFETIME,
-    CurrentPrincipal,
-    ensure_admin,
-    login,
-    principal_for,
-    revoke_bearer,
-)
+from server.api.auth import include_auth_routes
+from server.auth import ensure_admin, principal_for
 from server.calibration_runs import CalibrationRuns
 from server.control_lock import ControlLock, LockRequired
 from server.db.engine import make_engine, migrate
@@ -62,6 +55,7 @@ from server.scene import Scene3D
 from server.settings import Settings
 from server.treatments import Conflict, NotFound, TreatmentRunner
 from server.viewproxy import mount_view_proxy
+from sim.ur_emulator.process import EmulatorProcess
 
 _log = logging.getLogger("uvicorn.error")  # the server's lifecycle lines go with uvicorn's
 
@@ -75,15 +69,33 @@ def _backend_spec(settings: Settings) -> backends.BackendSpec:
     )
 
 
+def _start_emulator(spec: backends.BackendSpec) -> EmulatorProcess | None:
+    """Start the UR emulator process the worker will drive (robot ``ur-emulator``), or None."""
+    config = backends.emulator_config(spec)
+    if config is None:
+        return None
+    emulator = EmulatorProcess(config)
+    emulator.start()
+    _log.info(
+        "UR emulator on %s (dashboard %d, RTDE %d, OpenIGTLink %d; the twin inside, pid %s)",
+        emulator.host,
+        emulator.dashboard_port,
+        emulator.rtde_port,
+        emulator.igtl_port,
+        emulator.pid,
+    )
+    return emulator
+
+
 def _installation(settings: Settings, spec: backends.BackendSpec) -> installation.Installation:
     """The site's geometry: the twin's own, or the file ``COILPILOT_INSTALLATION_FILE``."""
     if settings.installation_file is not None:
         return installation.from_file(settings.installation_file)
-    if spec.robot.kind == "twin":
+    if spec.robot.kind in ("twin", "ur-emulator"):
         return installation.for_twin(spec.twin)
     raise InvalidInput(
         "COILPILOT_INSTALLATION_FILE must name the site's installation file (coil, marker "
-        "and stylus geometry, docs/installation.md) when the robot is not the twin"
+        "and stylus geometry, docs/installation.md) when the robot is a real UR"
     )
 
 
@@ -145,13 +157,6 @@ def mark_interrupted(engine: Engine) -> list[int]:
         return ids
 
 
-class LoginRequest(BaseModel):
-    """A user name and password."""
-
-    name: str = Field(min_length=1, max_length=64, examples=["operator1"])
-    password: str = Field(min_length=1, max_length=1024)
-
-
 def create_app(settings: Settings) -> FastAPI:
     """The console's FastAPI app for ``settings`` (module docstring)."""
 
@@ -180,50 +185,55 @@ def create_app(settings: Settings) -> FastAPI:
             )
         spec = _backend_spec(settings)
         app.state.installation = _installation(settings, spec)
-        link = WorkerLink(
-            backends.factory(spec),
-            LinkConfig(ready_timeout_s=settings.worker_ready_timeout_s),
-        )
-        ready = link.start()
-        _log.info("%s", ready.message)
-        app.state.link = link
-        app.state.started_monotonic = time.monotonic()
-        recorder = Recorder(engine, link)
-        recorder.start()
-        app.state.recorder = recorder
-        lock = ControlLock()
-        app.state.control_lock = lock
-        scene = Scene3D(settings.viser_port)
-        app.state.scene = scene
-        treatments = TreatmentRunner(
-            engine, link, recorder, lock, app.state.installation, scene=scene
-        )
-        treatments.start()
-        app.state.treatments = treatments
-        runs = CalibrationRuns(engine, link, app.state.installation)
-        runs.start_following()
-        app.state.calibration_runs = runs
-        live = LiveBroadcaster(link, settings.live_rate_hz)
-        live.start()
-        app.state.live = live
-        _log.info("3D view on http://127.0.0.1:%d (loopback only)", scene.port)
-        scene_task = asyncio.get_running_loop().create_task(_move_scene(link, scene))
+        emulator = _start_emulator(spec)
         try:
-            yield
+            link = WorkerLink(
+                backends.factory(spec),
+                LinkConfig(ready_timeout_s=settings.worker_ready_timeout_s),
+            )
+            ready = link.start()
+            _log.info("%s", ready.message)
+            app.state.link = link
+            app.state.started_monotonic = time.monotonic()
+            recorder = Recorder(engine, link)
+            recorder.start()
+            app.state.recorder = recorder
+            lock = ControlLock()
+            app.state.control_lock = lock
+            scene = Scene3D(settings.viser_port)
+            app.state.scene = scene
+            treatments = TreatmentRunner(
+                engine, link, recorder, lock, app.state.installation, scene=scene
+            )
+            treatments.start()
+            app.state.treatments = treatments
+            runs = CalibrationRuns(engine, link, app.state.installation)
+            runs.start_following()
+            app.state.calibration_runs = runs
+            live = LiveBroadcaster(link, settings.live_rate_hz)
+            live.start()
+            app.state.live = live
+            _log.info("3D view on http://127.0.0.1:%d (loopback only)", scene.port)
+            scene_task = asyncio.get_running_loop().create_task(_move_scene(link, scene))
+            try:
+                yield
+            finally:
+                # Reverse order of start: the view, the stream, then the worker (robot made safe).
+                scene_task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await scene_task
+                scene.close()
+                await live.stop()
+                runs.stop_following()
+                treatments.stop()
+                code = link.stop()
+                treatments.stop()  # the worker's last events (EXIT) into the log
+                recorder.stop()
+                link.close()
+                _log.info("controller worker stopped (exit code %s)", code)
         finally:
-            # Reverse order of start: the view, the stream, then the worker (robot made safe).
-            scene_task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await scene_task
-            scene.close()
-            await live.stop()
-            runs.stop_following()
-            treatments.stop()
-            code = link.stop()
-            treatments.stop()  # the worker's last events (EXIT) into the log
-            recorder.stop()
-            link.close()
-            _log.info("controller worker stopped (exit code %s)", code)
+            if emulator is not None:
+                _log.info("UR emulator stopped (exit code %s)", emulator.stop())
             engine.dispose()
 
     app = FastAPI(
@@ -247,6 +257,7 @@ def create_app(settings: Settings) -> FastAPI:
         review.router,
     ):
         app.include_router(router)
+    include_auth_routes(app)
 
     @app.exception_handler(CoilPilotError)
     async def _coilpilot_error(request: Request, exc: CoilPilotError) -> JSONResponse:
@@ -259,31 +270,6 @@ def create_app(settings: Settings) -> FastAPI:
             for error in exc.errors()
         ]
         return JSONResponse({"detail": "invalid request", "problems": problems}, status_code=422)
-
-    @app.post(f"{API}/auth/login", tags=["auth"])
-    def post_login(credentials: LoginRequest, request: Request) -> dict[str, Any]:
-        """A bearer token for a user name and password (valid 12 h)."""
-        try:
-            token, user = login(request.app.state.engine, credentials.name, credentials.password)
-        except InvalidInput as exc:
-            raise HTTPException(status.HTTP_401_UNAUTHORIZED, str(exc)) from None
-        return {
-            "token": token,
-            "token_type": "bearer",
-            "expires_in_s": int(LOGIN_TOKEN_LIFETIME.total_seconds()),
-            "user": {"name": user.name, "role": user.role},
-        }
-
-    @app.post(f"{API}/auth/logout", tags=["auth"])
-    def post_logout(request: Request, principal: CurrentPrincipal) -> dict[str, Any]:
-        """Revoke the bearer token of this request (a login token or an API token)."""
-        revoke_bearer(request.app.state.engine, request)
-        return {"revoked": True, "user": principal.name}
-
-    @app.get(f"{API}/auth/me", tags=["auth"])
-    def get_me(principal: CurrentPrincipal) -> dict[str, Any]:
-        """Who the token belongs to."""
-        return {"id": principal.user_id, "name": principal.name, "role": principal.role.value}
 
     @app.websocket("/ws/live")
     async def live_stream(websocket: WebSocket, token: str = "") -> None:

@@ -9,13 +9,19 @@
   :func:`require` builds the FastAPI dependency for a set of roles.
 * On first start with no user, :func:`ensure_admin` creates ``admin`` with the password from
   ``COILPILOT_ADMIN_PASSWORD`` or a generated one, returned once to be printed.
+* Failed logins are throttled by :class:`LoginLimiter` (per user name and per client address,
+  in memory: the route is in server.api.auth).
 """
 
 from __future__ import annotations
 
+import math
 import secrets
+import threading
+import time
+from collections import deque
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import timedelta
 from typing import Annotated
 
@@ -209,3 +215,153 @@ def require(roles: Iterable[Role]) -> Callable[[Principal], Principal]:
         return principal
 
     return check
+
+
+@dataclass(frozen=True)
+class LoginRateLimits:
+    """How many failed logins are allowed before the next attempt is refused unchecked.
+
+    Attributes:
+        max_failures: failures allowed in one window, per user name and per client address
+            (the next attempt is refused with its retry time once either count reaches it).
+        window_s: length of the sliding window [s].
+        max_tracked: most user names plus addresses remembered at once; beyond it the
+            expired ones are dropped, then the oldest (bounds the memory an attacker sending
+            random names can take).
+    """
+
+    max_failures: int = 5
+    window_s: float = 60.0
+    max_tracked: int = 10_000
+
+    def __post_init__(self) -> None:
+        if isinstance(self.max_failures, bool) or not 1 <= self.max_failures <= 1000:
+            raise InvalidInput(f"max_failures must be 1-1000, got {self.max_failures!r}")
+        if not math.isfinite(self.window_s) or not 1.0 <= self.window_s <= 86_400.0:
+            raise InvalidInput(f"window_s must be 1-86400 s, got {self.window_s!r}")
+        if isinstance(self.max_tracked, bool) or not 2 <= self.max_tracked <= 10_000_000:
+            raise InvalidInput(f"max_tracked must be 2-10000000, got {self.max_tracked!r}")
+
+
+@dataclass(frozen=True)
+class LoginRefusal:
+    """Why an attempt is refused before its password is checked.
+
+    Attributes:
+        retry_after_s: whole seconds until the oldest counted failure leaves the window.
+        reason: the sentence for the HTTP 429 (names the user name or the address, the count
+            and the wait; never a password).
+    """
+
+    retry_after_s: int
+    reason: str
+
+
+@dataclass
+class _Failures:
+    """Failure times [s, monotonic] of one key, oldest first, with the user name of each."""
+
+    times: deque[tuple[float, str]] = field(default_factory=deque)
+
+
+class LoginLimiter:
+    """Sliding-window count of failed logins per user name and per client address.
+
+    In memory, one per app (a restart forgets every count; with one uvicorn worker that is
+    the whole console). Thread-safe (the login route runs in the thread pool).
+
+    * :meth:`check` before the password is verified: a :class:`LoginRefusal` when the user
+      name, or the address, has ``max_failures`` failures in the last ``window_s``; the
+      password is then not checked at all, and the refused attempt is not counted (the lock
+      ends ``window_s`` after the failures, however often one retries).
+    * :meth:`failed` after a wrong name or password: counted for the name and the address.
+    * :meth:`succeeded` after a correct login: the name's failures are forgotten, and so are
+      the address's failures *for that name* (the typos the login explains); failures the
+      address made on other names stay counted, so an attacker cannot clear their count by
+      logging into an account of their own.
+
+    User names are compared case-folded (``Admin`` and ``admin`` share one count).
+    """
+
+    def __init__(
+        self,
+        limits: LoginRateLimits | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.limits = limits or LoginRateLimits()
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._by_name: dict[str, _Failures] = {}
+        self._by_address: dict[str, _Failures] = {}
+
+    def check(self, name: str, address: str) -> LoginRefusal | None:
+        """None if this attempt may check its password, else why not (class docstring)."""
+        key = _name_key(name)
+        now = self._clock()
+        with self._lock:
+            for table, table_key, label in (
+                (self._by_name, key, f"for user name {name.strip()[:64]!r}"),
+                (self._by_address, address, f"from address {address}"),
+            ):
+                found = table.get(table_key)
+                if found is None:
+                    continue
+                self._expire(found, now)
+                if len(found.times) >= self.limits.max_failures:
+                    oldest = found.times[-self.limits.max_failures][0]
+                    wait = max(1, math.ceil(oldest + self.limits.window_s - now))
+                    return LoginRefusal(
+                        wait,
+                        f"too many failed logins {label} ({len(found.times)} in the last "
+                        f"{self.limits.window_s:g} s): try again in {wait} s",
+                    )
+        return None
+
+    def failed(self, name: str, address: str) -> None:
+        """Count one failed attempt for ``name`` and ``address``."""
+        key = _name_key(name)
+        now = self._clock()
+        with self._lock:
+            for table, table_key in ((self._by_name, key), (self._by_address, address)):
+                found = table.get(table_key)
+                if found is None:
+                    self._make_room(table, now)
+                    found = table[table_key] = _Failures()
+                self._expire(found, now)
+                found.times.append((now, key))
+
+    def succeeded(self, name: str, address: str) -> None:
+        """Forget ``name``'s failures and ``address``'s failures on ``name``."""
+        key = _name_key(name)
+        with self._lock:
+            self._by_name.pop(key, None)
+            found = self._by_address.get(address)
+            if found is not None:
+                found.times = deque(entry for entry in found.times if entry[1] != key)
+                if not found.times:
+                    del self._by_address[address]
+
+    def tracked(self) -> int:
+        """User names plus addresses remembered now (for tests and diagnostics)."""
+        with self._lock:
+            return len(self._by_name) + len(self._by_address)
+
+    def _expire(self, found: _Failures, now: float) -> None:
+        horizon = now - self.limits.window_s
+        while found.times and found.times[0][0] <= horizon:
+            found.times.popleft()
+
+    def _make_room(self, table: dict[str, _Failures], now: float) -> None:
+        """Keep each table under half of ``max_tracked``: expired keys first, then oldest."""
+        if len(table) < self.limits.max_tracked // 2:
+            return
+        for table_key, found in list(table.items()):
+            self._expire(found, now)
+            if not found.times:
+                del table[table_key]
+        while len(table) >= self.limits.max_tracked // 2:
+            del table[next(iter(table))]
+
+
+def _name_key(name: str) -> str:
+    return name.strip().casefold()

@@ -26,8 +26,11 @@ from typing import Any
 from bench import loop, record, twin
 from bench.report import emit
 from control.errors import CoilPilotError
+from server import audit_cli
 from server.demo import DemoConfig, format_report, run_demo
 from sim import experiments, paper, plots, scenario
+from sim.ur_emulator.__main__ import build_parser as emulator_parser
+from sim.ur_emulator.__main__ import main as emulator_main
 
 
 def _positive_int(text: str) -> int:
@@ -75,11 +78,18 @@ def _parser() -> argparse.ArgumentParser:
     )
     one.add_argument("scenario", type=Path, help="scenario TOML file")
     one.add_argument("--out", type=Path, required=True, help="output directory")
+    one.add_argument(
+        "--via-rtde",
+        action="store_true",
+        help="drive the robot through ur_rtde (URRobot) and the tracker through OpenIGTLink "
+        "against a UR emulator process, in real time (docs/ur-emulator.md)",
+    )
 
     serve = commands.add_parser(
         "serve",
         help="start the console (FastAPI + the controller worker)",
-        description="Start the console server. With no options it runs on the twin, keeps "
+        description="Start the console server. With no options it runs on the simulator "
+        "(the twin behind the UR controller emulator, driven through ur_rtde), keeps "
         "an SQLite database in the data directory and listens on 127.0.0.1:8000. Every "
         "option can also come from the environment (COILPILOT_HOST, COILPILOT_PORT, ...).",
     )
@@ -87,10 +97,27 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument("--port", type=int, default=None, help="listen port (default 8000)")
     serve.add_argument("--data-dir", type=Path, default=None, help="data directory")
     serve.add_argument("--database-url", default=None, help="SQLAlchemy URL (default SQLite)")
-    serve.add_argument("--robot", default=None, help="twin (default) or ur:HOST")
+    serve.add_argument(
+        "--robot",
+        default=None,
+        help="ur-emulator (default; ur-emulator:127.x.y.z for another loopback address), "
+        "twin (the twin in the worker, no ur_rtde) or ur:HOST",
+    )
     serve.add_argument(
         "--tracker", default=None, help="twin (default), openigtlink:HOST:PORT or ndi:HOST"
     )
+
+    commands.add_parser(
+        "ur-emulator",
+        parents=[emulator_parser()],
+        add_help=False,
+        help="a standalone UR controller emulator (the twin behind it) for any ur_rtde program",
+        description="Serve the UR dashboard (29999), script (30003) and RTDE (30004) ports and "
+        "the twin's tracker over OpenIGTLink (18944) on a loopback address until interrupted "
+        "(docs/ur-emulator.md).",
+    )
+
+    audit_cli.add_parser(commands)
 
     user = commands.add_parser("user", help="manage console users")
     user_commands = user.add_subparsers(dest="user_command", required=True, metavar="ACTION")
@@ -160,6 +187,17 @@ def _parser() -> argparse.ArgumentParser:
         "--baseline-s", type=float, default=10.0, help="in contact with no client first [s]"
     )
     stream_bench.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    rtde_bench = target.add_parser(
+        "rtde",
+        help="the ur_rtde path at 500 Hz against the UR emulator: cycle period, call latency",
+        description="Start a UR emulator, connect URRobot (ur_rtde), press the coil on the "
+        "head in force mode at 500 Hz, then speedL; report cycle period and per-call latency "
+        "p50/p99/max (bench/rtde.py).",
+    )
+    rtde_bench.add_argument("--seconds", type=float, default=10.0, help="force mode [s]")
+    rtde_bench.add_argument("--speed-s", type=float, default=1.0, help="speedL phase [s]")
+    rtde_bench.add_argument("--host", default="127.0.0.11", help="the emulator's address")
+    rtde_bench.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     return parser
 
 
@@ -197,8 +235,17 @@ def _experiment(args: argparse.Namespace) -> int:
         return 0
     try:
         config = scenario.load_scenario(args.scenario)
-        record = experiments.run(config)
+        extra: dict[str, Any] = {}
+        if args.via_rtde:
+            from sim.ur_emulator import rig  # noqa: PLC0415 (ur_rtde, pyigtl only when asked)
+
+            through = rig.run_via_rtde(config)
+            record = through.record
+            extra = {"via": "rtde", "emulator_slips": through.slips, "loop": through.scheduling}
+        else:
+            record = experiments.run(config)
         figures: dict[str, Any] = experiments.metrics(record, config.controller.period_s)
+        figures.update(extra)
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "metrics.json").write_text(json.dumps(figures, indent=2) + "\n")
         plots.run_figures(record, args.out, args.scenario.stem)
@@ -209,6 +256,15 @@ def _experiment(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
+    if args.bench == "rtde":
+        from bench import rtde  # noqa: PLC0415 (ur_rtde only when asked)
+
+        try:
+            figures_rtde = rtde.measure(args.seconds, speed_s=args.speed_s, host=args.host)
+        except CoilPilotError as exc:
+            return _fail("bench rtde", exc)
+        emit(figures_rtde, args.out)
+        return 0
     if args.bench == "stream":
         from bench import stream  # noqa: PLC0415 (needs httpx and websockets clients)
 
@@ -281,7 +337,14 @@ def _serve(args: argparse.Namespace) -> int:
         flush=True,
     )
     config = uvicorn.Config(
-        create_app(settings), host=settings.host, port=settings.port, log_level="info"
+        create_app(settings),
+        host=settings.host,
+        port=settings.port,
+        log_level="info",
+        # The client address and scheme come from X-Forwarded-* only when the peer is a
+        # trusted reverse proxy (login throttling per address, the view cookie's Secure).
+        proxy_headers=True,
+        forwarded_allow_ips=settings.trusted_proxies,
     )
     with contextlib.suppress(KeyboardInterrupt):  # uvicorn re-raises Ctrl-C after shutdown
         uvicorn.Server(config).run()
@@ -312,7 +375,10 @@ def _user(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``coilpilot`` console script; returns the process exit code."""
-    args = _parser().parse_args(argv)
+    given = list(sys.argv[1:] if argv is None else argv)
+    args = _parser().parse_args(given)
+    if args.command == "ur-emulator":
+        return emulator_main(given[given.index("ur-emulator") + 1 :])
     if args.command == "demo":
         try:
             report = run_demo(DemoConfig(seed=args.seed))
@@ -329,6 +395,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _serve(args)
     if args.command == "user":
         return _user(args)
+    if args.command == "audit":
+        return audit_cli.run(args)
     return 2
 
 

@@ -8,6 +8,7 @@ that names the variable and what is allowed (pydantic's validation error, re-rai
 
 from __future__ import annotations
 
+import ipaddress
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +29,9 @@ class Settings(BaseSettings):
         data_dir: directory of the SQLite database and exports (created on start).
         database_url: SQLAlchemy URL; empty = ``sqlite:///<data_dir>/coilpilot.db``. PostgreSQL:
             ``postgresql+psycopg://user:password@host/db``.
-        robot: ``twin`` or ``ur:<host>``.
+        robot: ``ur-emulator[:<127.x.y.z>]`` (the default: the twin behind the UR controller
+            emulator, driven through ur_rtde like a real UR), ``twin`` (the twin in the worker
+            process, no ur_rtde) or ``ur:<host>`` (a UR5e; deployments must set it).
         tracker: ``twin``, ``openigtlink:<host>:<port>`` or ``ndi:<host>``.
         host, port: where the console listens (loopback by default: put a TLS reverse proxy in
             front to serve a network).
@@ -37,6 +40,9 @@ class Settings(BaseSettings):
         worker_ready_timeout_s: how long to wait for the controller worker to start [s].
         admin_password: the first administrator's password (used only when the database has
             no user; otherwise one is generated and printed once). Never logged.
+        trusted_proxies: comma-separated addresses or networks of the reverse proxies whose
+            ``X-Forwarded-For`` / ``X-Forwarded-Proto`` are believed (uvicorn's
+            ``forwarded_allow_ips``); the client address of anyone else is the peer's.
         installation_file: the site's installation TOML (coil, marker and stylus geometry,
             docs/installation.md); required with a real robot, optional on the twin.
     """
@@ -45,7 +51,7 @@ class Settings(BaseSettings):
 
     data_dir: Path = DEFAULT_DATA_DIR
     database_url: str = ""
-    robot: str = "twin"
+    robot: str = "ur-emulator"
     tracker: str = "twin"
     host: str = "127.0.0.1"
     port: int = Field(default=8000, ge=1, le=65535)
@@ -54,6 +60,7 @@ class Settings(BaseSettings):
     worker_ready_timeout_s: float = Field(default=60.0, gt=0.0, le=600.0)
     admin_password: SecretStr | None = None
     installation_file: Path | None = None
+    trusted_proxies: str = "127.0.0.1,::1"
 
     @field_validator("robot")
     @classmethod
@@ -72,6 +79,20 @@ class Settings(BaseSettings):
         except InvalidInput as exc:
             raise ValueError(f"{exc} (allowed: {TRACKER_FORMS})") from None
         return value.strip()
+
+    @field_validator("trusted_proxies")
+    @classmethod
+    def _proxies(cls, value: str) -> str:
+        items = [item.strip() for item in value.split(",") if item.strip()]
+        try:
+            for item in items:
+                ipaddress.ip_network(item, strict=False)
+        except ValueError:
+            raise ValueError(
+                "must be comma-separated IP addresses or networks (e.g. 172.30.250.2 or "
+                f"10.0.0.0/24), got {value!r}"
+            ) from None
+        return ",".join(items)
 
     @field_validator("database_url")
     @classmethod
