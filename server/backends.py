@@ -1,10 +1,22 @@
 """Which robot and tracker the worker drives, chosen by configuration (issue 4 item 5).
 
-Robot: ``twin`` (the MuJoCo twin, paced to the wall clock) or ``ur:<host>`` (a UR5e through
-ur_rtde, control.robot.ur). Tracker: ``twin`` (the twin's Polaris emulation; needs the twin
-robot, whose physics moves it), ``openigtlink:<host>:<port>`` (PLUS Toolkit / 3D Slicer,
-control.tracker.openigtlink) or ``ndi:<host>`` (a Polaris Vega on the network,
-control.tracker.ndi; its ROM files come with :class:`BackendSpec`).
+Robot:
+
+* ``ur-emulator[:<address>]`` (the simulator's default): the real robot code path on the
+  twin. The console starts the UR controller emulator (sim.ur_emulator, its own process, the
+  twin inside, on loopback ``127.0.0.2`` unless given) and the worker drives it with
+  :class:`~control.robot.ur.URRobot` through the unmodified ur_rtde client, exactly as it
+  would drive a UR5e;
+* ``twin``: the MuJoCo twin inside the worker process, paced to the wall clock (fast tests
+  and experiments; no ur_rtde in between);
+* ``ur:<host>``: a UR5e through ur_rtde (control.robot.ur).
+
+Tracker: ``twin`` (the twin's Polaris emulation; needs the twin behind the robot, whose
+physics moves it: with ``ur-emulator`` its frames come over OpenIGTLink from the emulator
+process into :class:`~control.tracker.openigtlink.OpenIGTLinkTracker`, the real backend),
+``openigtlink:<host>:<port>`` (PLUS Toolkit / 3D Slicer, control.tracker.openigtlink) or
+``ndi:<host>`` (a Polaris Vega on the network, control.tracker.ndi; its ROM files come with
+:class:`BackendSpec`).
 
 :func:`build` runs inside the worker process (the spawned worker calls
 ``functools.partial(build, spec)``), so everything here is picklable and nothing connects
@@ -26,10 +38,19 @@ from control.tracker.protocol import Tracker
 from control.worker import BackendFactory
 from sim.faults import TwinFaults, install, with_faults
 from sim.twin import GuidedTracker, Twin, TwinParams
+from sim.ur_emulator.server import EmulatorConfig
 
 _HOST = re.compile(r"^[A-Za-z0-9](?:[A-Za-z0-9.\-]{0,251}[A-Za-z0-9])?$")
 
-ROBOT_FORMS = "twin or ur:<host>"
+ROBOT_FORMS = "ur-emulator, ur-emulator:<127.x.y.z>, twin or ur:<host>"
+EMULATOR_HOST = "127.0.0.2"
+"""The loopback address the UR emulator serves by default (its ports are UR's, fixed)."""
+EMULATOR_WATCHDOG_HZ = 10.0
+"""The RTDE watchdog against the emulator: SAFETY.md's minimum (10 Hz: 100 ms without a
+command stops the program) instead of URConfig's 50 Hz. The emulator shares this machine's
+cores with the console, the worker and often a test suite; at 50 Hz a 20 ms stall of the
+worker process (its start-up, a loaded CI machine) stopped the program, which on a UR
+controller with its own cores would not happen."""
 TRACKER_FORMS = "twin, openigtlink:<host>:<port> or ndi:<host>"
 
 
@@ -46,7 +67,8 @@ def _host(text: str, what: str) -> str:
 
 @dataclass(frozen=True)
 class RobotChoice:
-    """A parsed ``--robot`` value: ``kind`` ``twin`` or ``ur`` (then ``host``)."""
+    """A parsed ``--robot`` value: ``kind`` ``twin``, ``ur-emulator`` or ``ur`` (with
+    ``host`` for the last two)."""
 
     kind: str
     host: str | None = None
@@ -62,7 +84,7 @@ class TrackerChoice:
 
 
 def parse_robot(text: str) -> RobotChoice:
-    """``twin`` or ``ur:<host>``.
+    """``ur-emulator[:<loopback address>]``, ``twin`` or ``ur:<host>``.
 
     Raises:
         InvalidInput: anything else (the message lists the allowed forms).
@@ -70,6 +92,20 @@ def parse_robot(text: str) -> RobotChoice:
     value = text.strip()
     if value == "twin":
         return RobotChoice("twin")
+    if value == "ur-emulator":
+        return RobotChoice("ur-emulator", EMULATOR_HOST)
+    if value.startswith("ur-emulator:"):
+        address = value.removeprefix("ur-emulator:")
+        try:
+            loopback = ipaddress.IPv4Address(address).is_loopback
+        except ValueError:
+            loopback = False
+        if not loopback:
+            raise InvalidInput(
+                f"robot ur-emulator:<address> needs an IPv4 loopback address (127.x.y.z: the "
+                f"emulator serves only this machine), got {address!r}"
+            )
+        return RobotChoice("ur-emulator", address)
     if value.startswith("ur:") and value[3:]:
         return RobotChoice("ur", _host(value[3:], "robot ur:<host>"))
     raise InvalidInput(f"robot must be {ROBOT_FORMS}, got {text!r}")
@@ -120,10 +156,10 @@ class BackendSpec:
     faults: TwinFaults | None = None
 
     def __post_init__(self) -> None:
-        if self.tracker.kind == "twin" and self.robot.kind != "twin":
+        if self.tracker.kind == "twin" and self.robot.kind == "ur":
             raise InvalidInput(
-                "tracker twin needs robot twin (the twin's physics moves its tracker); with a "
-                f"real robot choose {TRACKER_FORMS.replace('twin, ', '')}"
+                "tracker twin needs robot twin or ur-emulator (the twin's physics moves its "
+                f"tracker); with a real robot choose {TRACKER_FORMS.replace('twin, ', '')}"
             )
         if self.faults is not None and self.robot.kind != "twin":
             raise InvalidInput("faults can only be injected into the twin (robot twin)")
@@ -145,10 +181,13 @@ def build(spec: BackendSpec) -> tuple[Robot, Tracker]:
             params = with_faults(params, spec.faults)
         twin = Twin(params)
         robot: Robot = twin.robot
-    else:
-        from control.robot.ur import URConfig, URRobot  # noqa: PLC0415 (only for a real UR)
+    else:  # a UR or the UR emulator: the same code path
+        from control.robot.ur import URConfig, URRobot  # noqa: PLC0415 (only for ur_rtde)
 
-        robot = URRobot.open(URConfig(host=spec.robot.host or ""))
+        config = URConfig(host=spec.robot.host or "")
+        if spec.robot.kind == "ur-emulator":
+            config = replace(config, watchdog_min_frequency_hz=EMULATOR_WATCHDOG_HZ)
+        robot = URRobot.open(config)
     try:
         return robot, _tracker(spec, twin)
     except BaseException:
@@ -158,9 +197,11 @@ def build(spec: BackendSpec) -> tuple[Robot, Tracker]:
 
 def _tracker(spec: BackendSpec, twin: Twin | None) -> Tracker:
     choice = spec.tracker
+    if choice.kind == "twin" and spec.robot.kind == "ur-emulator":
+        return _emulated_tracker(spec.robot.host or EMULATOR_HOST)
     if choice.kind == "twin":
         if twin is None:  # BackendSpec refuses this; kept for a spec built by hand
-            raise InvalidInput("tracker twin needs robot twin")
+            raise InvalidInput("tracker twin needs robot twin or ur-emulator")
         tracker = twin.tracker if spec.faults is None else install(twin, spec.faults)
         return GuidedTracker(tracker, twin)
     if choice.kind == "openigtlink":
@@ -175,6 +216,29 @@ def _tracker(spec: BackendSpec, twin: Twin | None) -> Tracker:
     from control.tracker.ndi import NDIVegaConfig, NDIVegaTracker  # noqa: PLC0415
 
     return NDIVegaTracker(NDIVegaConfig(host=choice.host or "", rom_files=dict(spec.ndi_rom_files)))
+
+
+def _emulated_tracker(host: str) -> Tracker:
+    """The emulator's twin tracker through the real OpenIGTLink backend, with the emulator's
+    simulated hand for the stylus (sim.ur_emulator.guide)."""
+    from control.tracker.openigtlink import (  # noqa: PLC0415
+        OpenIGTLinkConfig,
+        OpenIGTLinkTracker,
+    )
+    from sim.ur_emulator.guide import EmulatorStylusGuide  # noqa: PLC0415
+    from sim.ur_emulator.igtl import IGTL_PORT  # noqa: PLC0415
+
+    return EmulatorStylusGuide(
+        OpenIGTLinkTracker(OpenIGTLinkConfig(host=host, port=IGTL_PORT)), host
+    )
+
+
+def emulator_config(spec: BackendSpec) -> EmulatorConfig | None:
+    """The UR emulator the console must start before the worker (robot ``ur-emulator``; its
+    twin is ``spec.twin``), or None."""
+    if spec.robot.kind != "ur-emulator":
+        return None
+    return EmulatorConfig(host=spec.robot.host or EMULATOR_HOST, twin=spec.twin)
 
 
 def factory(spec: BackendSpec) -> BackendFactory:

@@ -14,9 +14,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import os
 import pickle
 import signal
 import sys
+import threading
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
@@ -69,7 +72,29 @@ def build_parser() -> argparse.ArgumentParser:
         help="directory to write the received program and the RTDE recipes to",
     )
     parser.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
+    parser.add_argument(
+        "--parent-pid",
+        type=int,
+        default=None,
+        help="exit when this process is gone (checked every 0.5 s; EmulatorProcess sets it)",
+    )
     return parser
+
+
+PARENT_CHECK_S = 0.5
+"""How often the emulator checks that ``--parent-pid`` still lives [s]."""
+
+
+def _watch_parent(pid: int, emulator: UREmulator) -> None:
+    """Stop ``emulator`` once process ``pid`` is gone (this process is re-parented)."""
+
+    def watch() -> None:
+        while os.getppid() == pid:
+            time.sleep(PARENT_CHECK_S)
+        _log.warning("parent process %d is gone: stopping the emulator", pid)
+        emulator.stop()
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -102,6 +127,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
+    if args.parent_pid is not None:
+        _watch_parent(args.parent_pid, emulator)
     emulator.serve()
     return 0
 

@@ -13,13 +13,15 @@ SIGKILL after a grace period.
 A new emulator cannot reuse an address another live process serves: :meth:`start` refuses
 when one of the ports already accepts connections (else the probe would find the old
 emulator ready). The ports of a dead emulator do not block a restart (the servers set
-SO_REUSEADDR).
+SO_REUSEADDR). The child exits by itself when this process dies (``--parent-pid``: a
+SIGKILLed console leaves no emulator behind holding the address).
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import pickle
 import signal
 import socket
@@ -215,6 +217,8 @@ class EmulatorProcess:
             str(cfg.igtl_port or 0),
             "--log-level",
             self._log_level,
+            "--parent-pid",
+            str(os.getpid()),
         ]
         if cfg.publish_truth:
             arguments.append("--publish-truth")

@@ -21,7 +21,7 @@ ADMIN_PASSWORD = "the admin's long password"
 def client(tmp_path_factory: pytest.TempPathFactory):
     data = tmp_path_factory.mktemp("console")
     settings = load_settings(
-        data_dir=Path(data), viser_port=free_port(), admin_password=ADMIN_PASSWORD
+        robot="twin", data_dir=Path(data), viser_port=free_port(), admin_password=ADMIN_PASSWORD
     )
     with TestClient(create_app(settings)) as test_client:
         yield test_client

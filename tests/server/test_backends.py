@@ -9,12 +9,15 @@ import pytest
 from control.errors import InvalidInput
 from server import backends
 from sim.faults import TwinFaults
+from sim.twin import TwinParams
 
 
 @pytest.mark.parametrize(
     ("text", "kind", "host"),
     [
         ("twin", "twin", None),
+        ("ur-emulator", "ur-emulator", "127.0.0.2"),
+        ("ur-emulator:127.0.0.9", "ur-emulator", "127.0.0.9"),
         ("ur:192.168.1.10", "ur", "192.168.1.10"),
         ("ur:ur5e.lab", "ur", "ur5e.lab"),
     ],
@@ -26,7 +29,13 @@ def test_robot_forms(text, kind, host):
 
 @pytest.mark.parametrize("text", ["", "ur", "ur:", "UR:1.2.3.4", "robot", "ur:bad host", "ur:-x"])
 def test_bad_robot_forms_list_what_is_allowed(text):
-    with pytest.raises(InvalidInput, match=r"twin or ur:<host>|not a host name"):
+    with pytest.raises(InvalidInput, match=r"ur-emulator, .*twin or ur:<host>|not a host name"):
+        backends.parse_robot(text)
+
+
+@pytest.mark.parametrize("text", ["ur-emulator:", "ur-emulator:10.0.0.2", "ur-emulator:localhost"])
+def test_the_emulator_serves_only_a_loopback_address(text):
+    with pytest.raises(InvalidInput, match="IPv4 loopback address"):
         backends.parse_robot(text)
 
 
@@ -61,8 +70,18 @@ def test_bad_tracker_forms_say_what_is_allowed(text, match):
 
 
 def test_the_twin_tracker_needs_the_twin_robot():
-    with pytest.raises(InvalidInput, match="tracker twin needs robot twin"):
+    with pytest.raises(InvalidInput, match="tracker twin needs robot twin or ur-emulator"):
         backends.BackendSpec(robot=backends.parse_robot("ur:10.0.0.2"))
+
+
+def test_only_the_emulated_robot_asks_for_an_emulator_with_the_spec_twin():
+    assert backends.emulator_config(backends.BackendSpec()) is None
+    twin = TwinParams(seed=5)
+    spec = backends.BackendSpec(robot=backends.parse_robot("ur-emulator:127.0.0.9"), twin=twin)
+    config = backends.emulator_config(spec)
+    assert config is not None and config.host == "127.0.0.9" and config.twin == twin
+    with pytest.raises(InvalidInput, match="only be injected into the twin"):
+        backends.BackendSpec(robot=spec.robot, faults=TwinFaults())
 
 
 def test_faults_only_go_into_the_twin():

@@ -1,5 +1,6 @@
-"""`coilpilot serve` for real: uvicorn in its own process, the controller worker spawned by
-the lifespan, the health endpoint over HTTP, and a clean shutdown that stops the worker."""
+"""`coilpilot serve` for real: uvicorn in its own process, the UR emulator and the controller
+worker started by the lifespan (the default robot: ur_rtde against the emulated UR), the health
+endpoint over HTTP, and a clean shutdown that stops the worker, then the emulator."""
 
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ from control.errors import InvalidInput
 from server.settings import load_settings
 
 
-def test_serve_starts_the_worker_reports_health_and_stops_it(tmp_path: Path):
+def test_serve_starts_the_emulator_and_the_worker_reports_health_and_stops_both(tmp_path: Path):
     port = free_port()
     env = {
         **os.environ,
@@ -55,7 +56,7 @@ def test_serve_starts_the_worker_reports_health_and_stops_it(tmp_path: Path):
             assert process.poll() is None, process.stdout.read() if process.stdout else ""
             time.sleep(0.2)
         assert body is not None and body["status"] == "ok", body
-        assert body["worker"]["alive"] and body["robot"] == "twin"
+        assert body["worker"]["alive"] and body["robot"] == "ur-emulator"
         assert body["session"]["state"] == "idle"
         worker_pid = body["worker"]["pid"]
         assert tmp_path.is_dir()
@@ -64,6 +65,9 @@ def test_serve_starts_the_worker_reports_health_and_stops_it(tmp_path: Path):
         output = process.stdout.read() if process.stdout else ""
         assert process.returncode == 0, output
         assert "controller worker stopped" in output
+        assert "worker ready: robot URRobot, tracker EmulatorStylusGuide" in output
+        assert "UR emulator stopped (exit code 0)" in output
+        assert output.index("controller worker stopped") < output.index("UR emulator stopped")
         with pytest.raises(ProcessLookupError):
             os.kill(worker_pid, 0)
     finally:
@@ -103,7 +107,7 @@ def test_first_start_makes_an_admin_who_can_log_in_and_everything_else_needs_a_t
     from server.app import create_app
 
     monkeypatch.setenv("COILPILOT_ADMIN_PASSWORD", "a long enough secret")
-    settings = load_settings(data_dir=tmp_path, viser_port=free_port())
+    settings = load_settings(robot="twin", data_dir=tmp_path, viser_port=free_port())
     with TestClient(create_app(settings)) as client:
         assert (tmp_path / "coilpilot.db").is_file()
         assert client.get("/api/v1/health").status_code == 200
@@ -149,7 +153,7 @@ def test_the_live_websocket_needs_a_token_and_then_streams(tmp_path: Path, monke
     from server.app import create_app
 
     monkeypatch.setenv("COILPILOT_ADMIN_PASSWORD", "a long enough secret")
-    settings = load_settings(data_dir=tmp_path, viser_port=free_port())
+    settings = load_settings(robot="twin", data_dir=tmp_path, viser_port=free_port())
     with TestClient(create_app(settings)) as client:
         with pytest.raises(WebSocketDisconnect) as refused, client.websocket_connect("/ws/live"):
             pass
@@ -203,7 +207,10 @@ def test_a_session_left_running_by_a_dead_server_is_marked_interrupted_on_start(
         db.commit()
         running_id, ended_id = running.id, ended.id
     settings = load_settings(
-        data_dir=tmp_path, viser_port=free_port(), admin_password="a long enough secret"
+        robot="twin",
+        data_dir=tmp_path,
+        viser_port=free_port(),
+        admin_password="a long enough secret",
     )
     with TestClient(create_app(settings)):
         pass

@@ -18,6 +18,8 @@ ADMIN_PASSWORD = "the admin's long password"
 def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
     """The whole app (its lifespan starts the worker on the twin), in a new data directory."""
     settings = load_settings(
+        robot="twin",
+        tracker="twin",
         data_dir=Path(tmp_path_factory.mktemp("console")),
         viser_port=free_port(),
         admin_password=ADMIN_PASSWORD,
