@@ -124,6 +124,22 @@ class ControlLock:
                     "/api/v1/control/heartbeat"
                 )
 
+    def silence(self) -> str | None:
+        """Why no console watches the robot now, or None while the holder's heartbeat is
+        fresh: nobody holds the lock, or the holder's heartbeat is older than the limit."""
+        with self._lock:
+            now = self._clock()
+            holder = self._current(now)
+            if holder is None:
+                return "nobody holds the control lock"
+            age = now - holder.beat_s
+            if age > self.heartbeat_limit_s:
+                return (
+                    f"the console of {holder.name} went silent (heartbeat {age:.1f} s old, "
+                    f"limit {self.heartbeat_limit_s:g} s)"
+                )
+            return None
+
     @staticmethod
     def _missing(holder: Holder | None) -> str:
         if holder is None:

@@ -16,6 +16,12 @@ worker-error events are logged even with no active session.
 Who may do what (routes enforce roles, this module the lock): commands that start motion
 (plan, confirm, resume) need the control lock and a fresh console heartbeat
 (server.control_lock); stopping commands (stop, hold, retract, finish, abort) never do.
+
+An approach nobody watches is held: when the lock holder's heartbeat is older than its limit
+(1 s; the browser closed or lost the network) or nobody holds the lock while the session is
+APPROACHING, the pump thread sends Hold within 50 ms and logs ``session.held_unwatched`` with
+the reason. The operator resumes from a console with a fresh heartbeat. In contact the session
+goes on (the controller's own safety checks run every cycle; stopping is one click away).
 """
 
 from __future__ import annotations
@@ -57,6 +63,9 @@ from server.recorder import Recorder
 from server.scene import Scene3D, SceneGeometry
 
 _log = logging.getLogger("uvicorn.error")
+
+APPROACHING = sm.SessionState.APPROACHING.value
+"""The state in which an unwatched session is held (module docstring)."""
 
 
 class NotFound(CoilPilotError):
@@ -456,8 +465,29 @@ class TreatmentRunner:
         while not self._stop.wait(0.05):
             try:
                 self._follow()
+                self._guard_approach()
             except Exception:  # the log must keep up; a failure is retried next time
                 _log.exception("session event pump failed; retrying")
+
+    def _guard_approach(self) -> None:
+        """Hold an approach that no console watches: the lock holder's heartbeat went silent
+        (browser closed, network lost) or nobody holds the lock (module docstring)."""
+        if self._active is None or self._link.session.get("state") != APPROACHING:
+            return
+        why = self.lock.silence()
+        if why is None:
+            return
+        with self._mutex:
+            treatment_id = self.active  # (re-read under the mutex: it may have ended)
+            if treatment_id is None:
+                return
+            try:
+                self._link.request(sm.Hold())
+            except CoilPilotError as exc:  # the state moved on meanwhile (contact, a trip)
+                _log.warning("could not hold the unwatched approach: %s", exc)
+                return
+            _log.warning("approach of session %d held: %s", treatment_id, why)
+            self._log("session.held_unwatched", {"reason": why}, None, treatment_id)
 
     def _follow(self) -> None:
         events, self._event_seq = self._link.events_since(self._event_seq)
