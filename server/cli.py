@@ -186,7 +186,21 @@ def _parser() -> argparse.ArgumentParser:
     stream_bench.add_argument(
         "--baseline-s", type=float, default=10.0, help="in contact with no client first [s]"
     )
+    stream_bench.add_argument(
+        "--rest-rps", type=float, default=0.0, help="REST GETs per second alongside (0: none)"
+    )
     stream_bench.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    faults_bench = target.add_parser(
+        "faults",
+        help="the fault-injection suite: DIR/faults.json and DIR/faults.md",
+        description="Inject each fault into a worker session in contact on the paced twin and "
+        "measure the reaction, the time to the safe state, the highest contact force and the "
+        "telemetry lost (bench/faults.py; docs/safety.md).",
+    )
+    faults_bench.add_argument("--out", type=Path, required=True, help="output directory")
+    faults_bench.add_argument(
+        "--only", nargs="*", default=None, metavar="FAULT", help="run only these faults (names)"
+    )
     rtde_bench = target.add_parser(
         "rtde",
         help="the ur_rtde path at 500 Hz against the UR emulator: cycle period, call latency",
@@ -265,6 +279,14 @@ def _bench(args: argparse.Namespace) -> int:
             return _fail("bench rtde", exc)
         emit(figures_rtde, args.out)
         return 0
+    if args.bench == "faults":
+        from bench import faults  # noqa: PLC0415
+
+        try:
+            emit(faults.run(args.out, args.only), None)
+        except CoilPilotError as exc:
+            return _fail("bench faults", exc)
+        return 0
     if args.bench == "stream":
         from bench import stream  # noqa: PLC0415 (needs httpx and websockets clients)
 
@@ -274,6 +296,7 @@ def _bench(args: argparse.Namespace) -> int:
                 args.seconds,
                 live_rate_hz=args.live_rate_hz,
                 baseline_s=args.baseline_s,
+                rest_rps=args.rest_rps,
             )
         except CoilPilotError as exc:
             return _fail("bench stream", exc)

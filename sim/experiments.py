@@ -33,7 +33,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from types import MappingProxyType
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
@@ -44,9 +44,10 @@ from control import frames, loop, navigation
 from control.arrays import FloatArray, Transform, Vec3, as_vec3, float_field
 from control.errors import InvalidInput
 from control.landmarks import Landmarks, head_frame
+from control.robot.protocol import Robot
 from control.safety import Reaction
 from control.tracker.protocol import ToolPose, Tracker, TrackerFrame, stylus_tip_in
-from sim.twin import Twin, TwinParams
+from sim.twin import StageProfile, Twin, TwinParams
 
 Pipeline = Literal["full", "ground_truth"]
 LANDMARK_NAMES = ("nasion", "lpa", "rpa", "forehead", "inion", "vertex")
@@ -434,6 +435,39 @@ class HeldHeadTracker:
         self._tracker.close()
 
 
+class ExplainingRobot(Robot, Protocol):
+    """A Robot that says why it refused a command (the run's ``end``)."""
+
+    @property
+    def last_error(self) -> str:
+        """Why the last command was refused ("" when none was)."""
+        ...
+
+
+class Rig(Protocol):
+    """What :func:`run` drives: the twin itself (the default), or a robot and tracker on other
+    backends with a truth source (``sim.ur_emulator.rig.RTDERig``: ur_rtde and OpenIGTLink
+    against the UR emulator)."""
+
+    @property
+    def robot(self) -> ExplainingRobot:
+        """The robot behind the Robot Protocol."""
+        ...
+
+    @property
+    def tracker(self) -> Tracker:
+        """The tracker behind the Tracker Protocol."""
+        ...
+
+    def set_stage_motion(self, profile: StageProfile | None) -> None:
+        """Move the head stage along ``profile(t)`` (robot clock), or stop it."""
+        ...
+
+    def stage_offset(self) -> Vec3:
+        """The head stage's offset (3,) [m] from rest, base axes (ground truth)."""
+        ...
+
+
 @dataclass
 class Record:
     """What a run recorded, one row per force-control cycle (arrays filled by :func:`run`).
@@ -486,7 +520,7 @@ def _note_safety(record: Record, t: float, step: ctl.Step) -> None:
 
 
 def _recorder(
-    twin: Twin, config: ExperimentConfig, record: Record, tracker: HeldHeadTracker | None
+    twin: Rig, config: ExperimentConfig, record: Record, tracker: HeldHeadTracker | None
 ) -> Callable[[float, ctl.Step], None]:
     robot, cycles = twin.robot, round(config.duration_s / config.controller.period_s)
     stage, moved = config.stage, [False]
@@ -547,7 +581,7 @@ def in_contact_pose(config: ExperimentConfig, start: InContactStart) -> Transfor
     return frames.make_transform(R, outside + (hit - start.clearance_m) * axis)
 
 
-def _held_tracker(twin: Twin, config: ExperimentConfig) -> HeldHeadTracker | None:
+def _held_tracker(twin: Rig, config: ExperimentConfig) -> HeldHeadTracker | None:
     """The headband-holding wrapper when a stage move is run without retargeting."""
     if config.stage is None or config.stage.retarget:
         return None
@@ -563,10 +597,16 @@ def _twin_for(config: ExperimentConfig) -> Twin:
     return twin
 
 
-def run(config: ExperimentConfig, prepared: Prepared | None = None) -> Record:
-    """One run (module docstring, step 2); ``prepared`` defaults to :func:`prepare`'s."""
+def run(
+    config: ExperimentConfig, prepared: Prepared | None = None, *, rig: Rig | None = None
+) -> Record:
+    """One run (module docstring, step 2); ``prepared`` defaults to :func:`prepare`'s.
+
+    ``rig``: run on this robot/tracker pair instead of a twin built from ``config`` (its
+    twin parameters are then the rig's business, e.g. an emulator built from them).
+    """
     prepared = prepare(config) if prepared is None else prepared
-    twin = _twin_for(config)
+    twin: Rig = _twin_for(config) if rig is None else rig
     record = Record()
     tracker = _held_tracker(twin, config)
     begin = ctl.start if config.start is None else ctl.start_at_contact
@@ -574,7 +614,7 @@ def run(config: ExperimentConfig, prepared: Prepared | None = None) -> Record:
 
 
 def _finish(
-    twin: Twin,
+    twin: Rig,
     config: ExperimentConfig,
     setup: ctl.Setup,
     record: Record,
