@@ -27,13 +27,17 @@ websockets on ``/ws/live`` in ONE asyncio loop in this process and reads them fo
 * ``baseline``: with ``--baseline-s`` > 0, the same cycle counts over that many seconds in
   contact with no client, just before the clients connect (what the worker does on this
   machine without the stream);
+* with ``--rest-rps R`` > 0, a steady REST load in the same loop alongside the stream: R GETs
+  per second round robin over ``REST_PATHS`` (session, robot, health, control, tracker,
+  sessions list) as the operator; ``rest_requests``, ``rest_errors`` (any failure or status
+  >= 400, at most 20 shown) and ``rest_latency_ms_p50`` / ``_p99`` / ``_max``;
 * ``client_loop_lag_ms_p99`` / ``_max``: how late a 10 ms sleep woke in the clients' loop, and
   ``client_cpu_percent`` (this process): whether one loop was enough to receive everything on
   time, i.e. whether the latencies are the server's or this process's; ``host``: the CPUs
   and the 1-minute load average at the start and the end (other processes share them).
 
 Run: ``.venv/bin/python -m bench.stream [--clients N] [--seconds S] [--live-rate-hz R]
-[--baseline-s B] [--out FILE]``.
+[--baseline-s B] [--rest-rps R] [--out FILE]``.
 """
 
 from __future__ import annotations
@@ -48,6 +52,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import httpx
 import numpy as np
 import numpy.typing as npt
 from sqlalchemy import create_engine
@@ -78,6 +83,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--baseline-s", type=float, default=10.0, help="in contact with no client first [s]"
     )
+    parser.add_argument(
+        "--rest-rps", type=float, default=0.0, help="REST GETs per second alongside (0: none)"
+    )
     parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     args = parser.parse_args(argv)
     try:
@@ -86,6 +94,7 @@ def main(argv: list[str] | None = None) -> None:
             args.seconds,
             live_rate_hz=args.live_rate_hz,
             baseline_s=args.baseline_s,
+            rest_rps=args.rest_rps,
         )
     except InvalidInput as exc:
         parser.error(str(exc))
@@ -235,23 +244,83 @@ async def _probe_lag(until: float, out: list[float]) -> None:
         out.append(time.monotonic() - asked - 0.01)
 
 
-async def _stream(url: str, clients: int, seconds: float) -> tuple[list[_Received], list[float]]:
-    """Connect every client, then read them all for ``seconds`` in this loop."""
+@dataclass
+class _Rest:
+    """What the REST load saw: each request's latency [s], and the refused or failed ones."""
+
+    sent: int = 0
+    latencies_s: list[float] = field(default_factory=list)
+    errors: list[str] = field(default_factory=list)
+
+
+REST_PATHS = (
+    "/api/v1/sessions/{session_id}",
+    "/api/v1/robot",
+    "/api/v1/health",
+    "/api/v1/control",
+    "/api/v1/tracker",
+    "/api/v1/sessions?limit=20",
+)
+"""What the REST load asks for, round robin: what a dashboard and an integration poll."""
+
+
+async def _rest_load(rest: RestLoad, until: float, seen: _Rest) -> None:
+    """GET ``REST_PATHS`` in turn at ``rest.rps`` requests per second (open loop: a late
+    request goes out at once, none is skipped) until ``until`` (loop time)."""
+    loop = asyncio.get_running_loop()
+    headers = {"Authorization": f"Bearer {rest.token}"}
+    paths = [p.format(session_id=rest.session_id) for p in REST_PATHS]
+    async with httpx.AsyncClient(base_url=rest.base_url, headers=headers, timeout=10.0) as http:
+        start, k = loop.time(), 0
+        while (due := start + k / rest.rps) < until:
+            await asyncio.sleep(max(0.0, due - loop.time()))
+            path = paths[k % len(paths)]
+            k += 1
+            seen.sent += 1
+            sent = time.monotonic()
+            try:
+                response = await http.get(path)
+            except httpx.HTTPError as exc:
+                seen.errors.append(f"{path}: {exc!r}")
+                continue
+            seen.latencies_s.append(time.monotonic() - sent)
+            if response.status_code >= 400:
+                seen.errors.append(f"{path}: {response.status_code} {response.text[:120]}")
+
+
+@dataclass(frozen=True)
+class RestLoad:
+    """A steady REST load next to the stream: ``rps`` GETs per second with ``token``."""
+
+    base_url: str
+    token: str
+    session_id: int
+    rps: float
+
+
+async def _stream(
+    url: str, clients: int, seconds: float, rest: RestLoad | None = None
+) -> tuple[list[_Received], list[float], _Rest]:
+    """Connect every client, then read them all for ``seconds`` in this loop (and run the
+    REST load, if any, alongside)."""
     sockets = await asyncio.gather(
         *(connect(url, proxy=None, open_timeout=20.0) for _ in range(clients))
     )
     received = [_Received() for _ in sockets]
     lag: list[float] = []
+    seen = _Rest()
     try:
         start = asyncio.get_running_loop().time()
         until = start + seconds
+        load = [] if rest is None else [_rest_load(rest, until, seen)]
         await asyncio.gather(
             _probe_lag(until, lag),
+            *load,
             *(_read(ws, start, until, r) for ws, r in zip(sockets, received, strict=True)),
         )
     finally:
         await asyncio.gather(*(ws.close() for ws in sockets), return_exceptions=True)
-    return received, lag
+    return received, lag, seen
 
 
 def _percentile_ms(values: list[float] | npt.NDArray[np.float64], q: float) -> float | None:
@@ -261,7 +330,9 @@ def _percentile_ms(values: list[float] | npt.NDArray[np.float64], q: float) -> f
 # --------------------------------------------------------------------------- the run
 
 
-def _check(clients: int, seconds: float, live_rate_hz: float, baseline_s: float) -> None:
+def _check(
+    clients: int, seconds: float, live_rate_hz: float, baseline_s: float, rest_rps: float
+) -> None:
     if isinstance(clients, bool) or not isinstance(clients, int) or not 1 <= clients <= 200:
         raise InvalidInput(f"clients must be an integer in [1, 200], got {clients!r}")
     if not 1.0 <= seconds <= 3600.0:
@@ -270,6 +341,8 @@ def _check(clients: int, seconds: float, live_rate_hz: float, baseline_s: float)
         raise InvalidInput(f"live_rate_hz must be in [1, 60] Hz, got {live_rate_hz:g}")
     if not 0.0 <= baseline_s <= 600.0:
         raise InvalidInput(f"baseline_s must be in [0, 600] s, got {baseline_s:g}")
+    if not 0.0 <= rest_rps <= 500.0:
+        raise InvalidInput(f"rest_rps must be in [0, 500] requests/s, got {rest_rps:g}")
 
 
 def run(
@@ -278,6 +351,7 @@ def run(
     *,
     live_rate_hz: float = 30.0,
     baseline_s: float = 0.0,
+    rest_rps: float = 0.0,
     data_dir: Path | None = None,
 ) -> dict[str, Any]:
     """The figures of one run (module docstring).
@@ -287,13 +361,14 @@ def run(
         seconds: streaming time [s], 1-3600.
         live_rate_hz: the server's live stream rate per client [Hz], 1-60.
         baseline_s: in contact with no client before streaming [s] (0: no baseline).
+        rest_rps: REST GETs per second alongside the stream (0: none), 0-500.
         data_dir: the console's data directory; None: a temporary one, removed after.
 
     Raises:
         InvalidInput: a parameter out of range.
         ConsoleError: the console did not start, or a REST step failed.
     """
-    _check(clients, seconds, live_rate_hz, baseline_s)
+    _check(clients, seconds, live_rate_hz, baseline_s, rest_rps)
     with tempfile.TemporaryDirectory(prefix="coilpilot-stream-") as folder:
         console = ConsoleProcess(
             Path(folder) if data_dir is None else data_dir,
@@ -302,13 +377,13 @@ def run(
         )
         console.start()
         try:
-            return _measure(console, clients, seconds, baseline_s)
+            return _measure(console, clients, seconds, baseline_s, rest_rps)
         finally:
             console.stop()
 
 
 def _measure(
-    console: ConsoleProcess, clients: int, seconds: float, baseline_s: float
+    console: ConsoleProcess, clients: int, seconds: float, baseline_s: float, rest_rps: float
 ) -> dict[str, Any]:
     load_start = _load()
     with ConsoleClient(console.url) as admin, ConsoleClient(console.url) as operator:
@@ -324,7 +399,11 @@ def _measure(
             baseline = _stored_cycles(operator, console, session_id, t0, t0 + baseline_s)
         url = f"ws://127.0.0.1:{console.port}/ws/live?token={operator.token}"
         cpu0, wall0 = time.process_time(), time.monotonic()
-        received, lag = asyncio.run(_stream(url, clients, seconds))
+        rest = None
+        if rest_rps > 0.0:
+            token = operator.token or ""
+            rest = RestLoad(console.url, token, session_id, rest_rps)
+        received, lag, polled = asyncio.run(_stream(url, clients, seconds, rest))
         cpu_percent = 100.0 * (time.process_time() - cpu0) / (time.monotonic() - wall0)
         state = _require_contact(operator, session_id, "after streaming")
         stamps = [t for r in received for t in r.t_s]
@@ -352,6 +431,12 @@ def _measure(
         "in_contact_throughout": seen == ["in_contact"] and state == "in_contact",
         **cycles,
         "baseline": None if baseline is None else {"seconds": baseline_s, **baseline},
+        "rest_rps": rest_rps,
+        "rest_requests": polled.sent,
+        "rest_errors": polled.errors[:20],
+        "rest_latency_ms_p50": _percentile_ms(polled.latencies_s, 50),
+        "rest_latency_ms_p99": _percentile_ms(polled.latencies_s, 99),
+        "rest_latency_ms_max": _percentile_ms(polled.latencies_s, 100),
         "client_loop_lag_ms_p99": _percentile_ms(lag, 99),
         "client_loop_lag_ms_max": _percentile_ms(lag, 100),
         "client_cpu_percent": round(cpu_percent, 1),

@@ -21,13 +21,17 @@ KEYS = {
     "session_state", "session_states_seen", "in_contact_throughout", "cycles", "cycles_missing",
     "late_cycles_over_1ms", "cycles_after_blocking_commands", "late_ms_max",
     "late_cycles_source", "baseline", "client_loop_lag_ms_p99", "client_loop_lag_ms_max",
-    "client_cpu_percent",
+    "client_cpu_percent", "rest_requests", "rest_errors", "rest_latency_ms_p50",
+    "rest_latency_ms_p99", "rest_latency_ms_max",
 }  # fmt: skip
 
 
 def test_a_short_stream_run_prints_every_figure_with_sane_values(capsys, tmp_path):
     out = tmp_path / "stream.json"
-    stream.main(["--clients", "2", "--seconds", "3", "--baseline-s", "1", "--out", str(out)])
+    stream.main(
+        ["--clients", "2", "--seconds", "3", "--baseline-s", "1", "--rest-rps", "20",
+         "--out", str(out)]
+    )  # fmt: skip
     report = json.loads(capsys.readouterr().out)
     assert json.loads(out.read_text()) == report
     assert set(report) >= KEYS, KEYS - set(report)
@@ -43,6 +47,10 @@ def test_a_short_stream_run_prints_every_figure_with_sane_values(capsys, tmp_pat
     assert report["late_cycles_source"] in {"export", "database"}
     assert report["baseline"]["seconds"] == 1 and report["baseline"]["cycles"] > 400
     assert report["client_loop_lag_ms_max"] >= 0 and report["client_cpu_percent"] > 0
+    # the REST load ran alongside: every request answered, none refused
+    assert report["rest_rps"] == 20 and report["rest_requests"] >= 30
+    assert report["rest_errors"] == []
+    assert 0 < report["rest_latency_ms_p50"] <= report["rest_latency_ms_p99"]
 
 
 def test_late_cycles_leave_out_the_cycle_after_a_blocking_command_and_count_gaps():
@@ -69,6 +77,7 @@ def test_late_cycles_leave_out_the_cycle_after_a_blocking_command_and_count_gaps
         ({"clients": 0, "seconds": 3.0}, "clients"),
         ({"clients": 2, "seconds": 0.5}, "seconds"),
         ({"clients": 2, "seconds": 3.0, "live_rate_hz": 90.0}, "live_rate_hz"),
+        ({"clients": 2, "seconds": 3.0, "rest_rps": -1.0}, "rest_rps"),
     ],
 )
 def test_the_bench_refuses_parameters_out_of_range_before_starting_anything(arguments, match):

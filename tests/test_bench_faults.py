@@ -1,0 +1,46 @@
+"""`coilpilot bench faults`: one real case end to end, the table, and bad names refused."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from bench import faults
+from control.errors import InvalidInput
+
+KEYS = {"fault", "reaction", "time_to_safe_s", "max_fc_n", "samples_lost", "safe"}
+
+
+def test_a_protective_stop_case_runs_and_writes_the_json_and_the_table(tmp_path: Path) -> None:
+    summary = faults.run(tmp_path, ["robot protective stop"])
+    assert summary["faults"] == 1
+    rows = json.loads((tmp_path / "faults.json").read_text())
+    assert len(rows) == 1 and set(rows[0]) >= KEYS
+    row = rows[0]
+    assert row["safe"] is True and row["samples_lost"] == 0, row
+    assert "protective stop" in row["reaction"] and row["final_state"] == "fault"
+    assert 0.0 <= row["time_to_safe_s"] < 1.0
+    table = (tmp_path / "faults.md").read_text()
+    assert "| robot protective stop |" in table and "1 of 1 safe." in table
+
+
+def test_the_table_marks_an_unsafe_row_and_lists_it() -> None:
+    unsafe = faults.Row("x", "stop", "nothing", None, 50.0, 3, False, "in_contact")
+    text = faults.table([unsafe])
+    assert "| never | 50.0 | 3 | **no** |" in text and "Not safe: x." in text
+
+
+def test_every_case_of_the_issue_is_in_the_suite_once() -> None:
+    names = list(faults.suite().runners)
+    assert len(names) == len(set(names)) >= 14
+    for needed in ("coil marker occluded 0.2 s", "head drift 1.5 mm/s for 60 s",
+                   "robot protective stop", "head jump 15 mm (stage)"):  # fmt: skip
+        assert needed in names
+
+
+def test_an_unknown_fault_name_is_refused_with_the_known_ones(tmp_path: Path) -> None:
+    with pytest.raises(InvalidInput, match=r"known: .*robot protective stop"):
+        faults.run(tmp_path, ["meteor strike"])
+    assert not (tmp_path / "faults.json").exists()
