@@ -17,9 +17,6 @@ from collections.abc import Iterator
 
 import pytest
 
-pytest.importorskip("rtde_control")
-pytest.importorskip("pyigtl")
-
 from control.errors import InvalidInput
 from sim import experiments as ex
 from sim.twin import TwinParams
