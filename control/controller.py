@@ -432,10 +432,35 @@ def step(
 def _mark_blocking(result: Step) -> Step:
     """Record in the state whether the step's commands include a blocking one (the next
     cycle may then start late without being an overrun)."""
-    blocked = any(isinstance(c, _BLOCKING) for c in result.commands)
+    blocked = False
+    for command in result.commands:
+        if isinstance(command, _BLOCKING):
+            blocked = True
+            break
     if blocked == result.state.blocked:
         return result
     return replace(result, state=replace(result.state, blocked=blocked))
+
+
+def _next_cycle(
+    state: ControllerState,
+    supervisor: SupervisorState,
+    t_s: float,
+    T_base_target: Transform,
+    schedule: ScheduleState | None,
+) -> ControllerState:
+    """``replace(state, supervisor=..., t_prev_s=t_s, T_base_target=..., schedule=...)``,
+    the one state copy of every cycle, without ``dataclasses.replace``'s per-field
+    introspection (4 µs of a 2 ms period). ControllerState has no ``__post_init__``, so
+    copying its fields is all ``replace`` would do."""
+    copied = object.__new__(ControllerState)
+    fields = copied.__dict__
+    fields.update(state.__dict__)
+    fields["supervisor"] = supervisor
+    fields["t_prev_s"] = t_s
+    fields["T_base_target"] = T_base_target
+    fields["schedule"] = schedule
+    return copied
 
 
 def _step(
@@ -481,8 +506,12 @@ def _step(
         sphere_centre=sphere_centre,
         sphere_radius=setup.sphere_radius,
         target_point=None if T_cam_marker is None else T_base_target[:3, 3],
+        # Predicted only when the supervisor will compare it: a coil frame newer than its
+        # last evaluation (the check runs at the tracker's 60 Hz, not at every cycle).
         coil_marker_predicted=None
         if setup.T_tool_marker is None
+        or measurement.frame is None
+        or measurement.frame.frame_number <= state.supervisor.coil_frame
         else setup.T_cam_base @ T @ setup.T_tool_marker,
         coil_tool=setup.coil_tool,
         workspace=params.workspace,
@@ -504,12 +533,12 @@ def _step(
         contact_step = force_torque_step(cycle, state.schedule, params.force)
     # The schedule's new state is taken now (one copy of the state per cycle); it only matters
     # in CONTACT, and a phase left for a fault or a retract never reads it again.
-    state = replace(
+    state = _next_cycle(
         state,
-        supervisor=supervisor,
-        t_prev_s=measurement.t_s,
-        T_base_target=T_base_target,
-        schedule=state.schedule if contact_step is None else contact_step.state,
+        supervisor,
+        measurement.t_s,
+        T_base_target,
+        state.schedule if contact_step is None else contact_step.state,
     )
 
     if reaction >= Reaction.PROTECTIVE_STOP:

@@ -22,7 +22,12 @@ from control.commands import (
     StopL,
     ZeroFtSensor,
 )
+from control.compliance import FORCE_MODE_SELECTION
 from control.robot.protocol import Robot
+
+_SELECTION_FLOAT = FORCE_MODE_SELECTION.astype(np.float64)
+"""The shared selection as the float array ``forceMode`` takes (read-only), converted once."""
+_SELECTION_FLOAT.setflags(write=False)
 
 
 @dataclass(frozen=True)
@@ -50,9 +55,12 @@ def send(robot: Robot, command: Command) -> CommandRefused | None:
         return None if ok else CommandRefused(command, "speedL")
     if isinstance(command, ForceMode):
         c = command.command
-        ok = robot.force_mode(
-            c.task_frame, c.selection.astype(np.float64), c.wrench, c.force_type, c.limits
+        selection = (
+            _SELECTION_FLOAT
+            if c.selection is FORCE_MODE_SELECTION
+            else c.selection.astype(np.float64)
         )
+        ok = robot.force_mode(c.task_frame, selection, c.wrench, c.force_type, c.limits)
         return None if ok else CommandRefused(command, "forceMode")
     if isinstance(command, SetCompliance):
         if not robot.force_mode_set_damping(command.damping):

@@ -185,7 +185,11 @@ def rotvec_to_matrix(rotvec: Vec3) -> Matrix3:
     Taylor series for small θ so that the result is accurate at every angle. Written out in
     float arithmetic: it runs several times per 500 Hz cycle.
     """
-    x, y, z = float(rotvec[0]), float(rotvec[1]), float(rotvec[2])
+    return np.array(_rodrigues(float(rotvec[0]), float(rotvec[1]), float(rotvec[2])))
+
+
+def _rodrigues(x: float, y: float, z: float) -> list[list[float]]:
+    """The rows of :func:`rotvec_to_matrix` of the rotation vector ``(x, y, z)`` as floats."""
     theta_sq = x * x + y * y + z * z
     theta = math.sqrt(theta_sq)
     if theta < _SMALL_ANGLE:
@@ -195,13 +199,11 @@ def rotvec_to_matrix(rotvec: Vec3) -> Matrix3:
         a = math.sin(theta) / theta
         b = (1.0 - math.cos(theta)) / theta_sq
     # [r]×² = r rᵀ − θ² I, so the diagonal is 1 − b (θ² − r_i²).
-    return np.array(
-        [
-            [1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
-            [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
-            [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)],
-        ]
-    )
+    return [
+        [1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
+        [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
+        [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)],
+    ]
 
 
 def matrix_to_rotvec(rotation: Matrix3) -> Vec3:
@@ -291,7 +293,9 @@ def ur_pose_to_matrix(ur_pose: ArrayLike, name: str = "ur_pose") -> Transform:
         InvalidInput: not 6 finite numbers.
     """
     pose = as_array(ur_pose, (6,), name)
-    return make_transform(rotvec_to_matrix(pose[3:]), pose[:3])
+    x, y, z, rx, ry, rz = pose.tolist()
+    r0, r1, r2 = _rodrigues(rx, ry, rz)
+    return np.array([[*r0, x], [*r1, y], [*r2, z], [0.0, 0.0, 0.0, 1.0]])
 
 
 def matrix_to_ur_pose(transform: Transform) -> FloatArray:
@@ -310,9 +314,8 @@ def quat_from_matrix(rotation: Matrix3) -> FloatArray:
 
 def _quat_of(m: Matrix3) -> tuple[float, float, float, float]:
     """:func:`quat_from_matrix` as four floats (the 500 Hz paths use them directly)."""
-    m00, m01, m02 = float(m[0, 0]), float(m[0, 1]), float(m[0, 2])
-    m10, m11, m12 = float(m[1, 0]), float(m[1, 1]), float(m[1, 2])
-    m20, m21, m22 = float(m[2, 0]), float(m[2, 1]), float(m[2, 2])
+    # One conversion of the nine elements (nine numpy scalar reads cost three times more).
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m[:3, :3].tolist()
     trace = m00 + m11 + m22
     if trace > 0.0:
         s = 2.0 * math.sqrt(trace + 1.0)

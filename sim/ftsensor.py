@@ -141,6 +141,8 @@ class WristFTSensor:
         self._bias: FloatArray = rng.normal(0.0, 1.0, 6) * np.array([force] * 3 + [torque] * 3)
         rate_f, rate_t = params.drift_force_n_per_s, params.drift_torque_nm_per_s
         self._drift: FloatArray = rng.normal(0.0, 1.0, 6) * np.array([rate_f] * 3 + [rate_t] * 3)
+        self._bias_values = tuple(self._bias.tolist())
+        self._drift_values = tuple(self._drift.tolist())
         self._noise_scale = np.array([params.noise_force_n] * 3 + [params.noise_torque_nm] * 3)
         self._noise = np.empty((0, 6))
         self._next_noise = 0
@@ -199,16 +201,23 @@ class WristFTSensor:
         self._next_noise += 1
         wx, wy, wz = (R_base_sensor.T @ self._weight_base).tolist()  # payload weight, sensor
         cx, cy, cz = self._com
-        s = self._sensor
-        s[:3] = force_raw
-        s[3:] = torque_raw
-        # Steps 1-2: payload compensation f += w, τ += c × w; bias, drift and noise.
-        s += (wx, wy, wz, cy * wz - cz * wy, cz * wx - cx * wz, cx * wy - cy * wx)
-        s += self._bias
-        s += self._drift * (t_s - self._t0)
-        s += noise
-        s -= self._offset  # step 3
-        fx, fy, fz, tx, ty, tz = s.tolist()
+        dt = t_s - self._t0
+        # Steps 1-2: payload compensation f += w, τ += c × w; bias, drift and noise; step 3:
+        # minus the zero offset. Per element in float arithmetic, in that order (six numpy
+        # operations on a 6-vector cost more than the arithmetic).
+        fx, fy, fz, tx, ty, tz = (
+            raw + compensation + bias + drift * dt + draw - offset
+            for raw, compensation, bias, drift, draw, offset in zip(
+                (*force_raw.tolist(), *torque_raw.tolist()),
+                (wx, wy, wz, cy * wz - cz * wy, cz * wx - cx * wz, cx * wy - cy * wx),
+                self._bias_values,
+                self._drift_values,
+                noise.tolist(),
+                self._offset.tolist(),
+                strict=True,
+            )
+        )
+        self._sensor[:] = (fx, fy, fz, tx, ty, tz)
         rx, ry, rz = self._lever
         # Steps 4-5: torque about the TCP, τ − r × f, then both rows into base axes.
         self._base[:] = (

@@ -141,6 +141,9 @@ class _Move:
     t0_s: float
 
 
+_BINARY = frozenset((0.0, 1.0))
+"""The values a force-mode selection may hold."""
+
 _ZERO3 = np.zeros(3)
 _ZERO3.setflags(write=False)
 
@@ -265,6 +268,7 @@ class TwinRobot:
         self._servo_tau = period
         self._move: _Move | None = None
         self._force: _ForceMode | None = None
+        self._held_axes: dict[tuple[float, ...], tuple[int, ...]] = {}
         self._listeners: list[PhysicsListener] = []
         self._paced = bool(paced)
         self._wall_anchor: float | None = None
@@ -460,9 +464,10 @@ class TwinRobot:
         pose, chosen, command, bounds = _vectors6(
             (task_frame, selection, wrench, limits), ("task_frame", "selection", "wrench", "limits")
         )
-        if not ((chosen == 0.0) | (chosen == 1.0)).all():
-            raise InvalidInput(f"selection must hold only 0 and 1, got {chosen.tolist()}")
-        if (bounds < 0.0).any():
+        axes = tuple(chosen.tolist())
+        if not _BINARY.issuperset(axes):
+            raise InvalidInput(f"selection must hold only 0 and 1, got {list(axes)}")
+        if min(bounds.tolist()) < 0.0:
             raise InvalidInput(f"limits must be ≥ 0, got {bounds.tolist()}")
         if isinstance(force_type, bool) or not isinstance(force_type, int | np.integer):
             raise InvalidInput(f"force_type must be an integer, got {force_type!r}")
@@ -474,7 +479,9 @@ class TwinRobot:
                 "frame not transformed)"
             )
         R_task = frames.rotvec_to_matrix(pose[3:])
-        held = tuple(i for i in range(6) if chosen[i] == 0.0)
+        held = self._held_axes.get(axes)
+        if held is None:  # the held axes of each selection, computed once
+            held = self._held_axes[axes] = tuple(i for i in range(6) if axes[i] == 0.0)
         state = self._force
         if state is None or state.held != held:
             velocity = np.concatenate((R_task.T @ self._twist[:3], R_task.T @ self._twist[3:]))

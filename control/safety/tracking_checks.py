@@ -57,7 +57,8 @@ def check_marker(
         out_of_volume: the tracker's out-of-volume status.
         limits: the active limits.
     """
-    if missing or not math.isfinite(float(np.sum(pose))):
+    total = pose.sum() if isinstance(pose, np.ndarray) else np.sum(pose)  # one reduction
+    if missing or not math.isfinite(float(total)):
         why = "reported missing by the tracker" if missing else "pose is not finite"
         return (
             make_violation(
@@ -239,6 +240,10 @@ class ContactErrorTimer:
     above_s: float = 0.0
 
 
+_NO_CONTACT_ERROR: CheckStep[ContactErrorTimer] = CheckStep(ContactErrorTimer(), ())
+"""The result of every cycle with e within its limit (immutable, so one is shared)."""
+
+
 def update_contact_error(
     timer: ContactErrorTimer,
     error_m: float,
@@ -260,7 +265,7 @@ def update_contact_error(
         limits: the active limits.
     """
     if not in_contact or error_m <= limits.contact_error_max_m:
-        return CheckStep(ContactErrorTimer(), ())
+        return _NO_CONTACT_ERROR
     above = timer.above_s + elapsed(dt_s)
     violations: tuple[Violation, ...] = ()
     if not above <= limits.contact_error_s:

@@ -361,3 +361,17 @@ def test_contact_detection_parameters_are_validated():
         ctl.ControllerParams(contact_confirm_cycles=0)
     with pytest.raises(InvalidInput, match="contact_baseline_cycles must be an integer"):
         ctl.ControllerParams(contact_baseline_cycles=2.5)  # type: ignore[arg-type]
+
+
+def test_the_per_cycle_state_copy_equals_dataclasses_replace():
+    world = World(home())
+    state = started(world)
+    supervisor = replace(state.supervisor, head_frame=7)
+    target = state.T_base_target + 0.001
+    copied = ctl._next_cycle(state, supervisor, 1.25, target, None)
+    expected = replace(
+        state, supervisor=supervisor, t_prev_s=1.25, T_base_target=target, schedule=None
+    )
+    assert copied == expected
+    assert copied is not state and state.t_prev_s != 1.25  # the input is left as it was
+    assert not hasattr(ctl.ControllerState, "__post_init__")  # nothing that replace would run

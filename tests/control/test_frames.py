@@ -325,3 +325,10 @@ def test_slerp_matches_scipy_halfway():
 def test_slerp_rejects_fraction_outside_unit_interval(fraction):
     with pytest.raises(InvalidInput, match=r"\[0, 1\]"):
         frames.slerp(np.array([1.0, 0, 0, 0]), np.array([0.0, 1, 0, 0]), fraction)
+
+
+@given(transforms(vec3_10))
+def test_ur_pose_to_matrix_equals_rotation_and_translation_bit_for_bit(T):
+    pose = frames.matrix_to_ur_pose(T)
+    expected = frames.make_transform(frames.rotvec_to_matrix(pose[3:]), pose[:3])
+    np.testing.assert_array_equal(frames.ur_pose_to_matrix(pose), expected)
