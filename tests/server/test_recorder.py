@@ -3,11 +3,14 @@ treatment session is stored, sequence numbers prove it, and rows outside a sessi
 
 from __future__ import annotations
 
+import subprocess
+import sys
+import textwrap
 import time
 from pathlib import Path
 
 import numpy as np
-from sqlalchemy import Engine
+from sqlalchemy import Engine, event
 from sqlmodel import Session
 
 from control.link import WorkerLink
@@ -96,5 +99,89 @@ def test_rows_whose_write_failed_at_the_end_of_a_session_are_written_later_to_it
         link.close()
     with Session(engine) as db:
         assert stored_rows(db, treatment_id) == end - first
+        assert sequence_gaps(db, treatment_id) == []
+    engine.dispose()
+
+
+def test_a_database_locked_by_another_process_delays_rows_but_loses_none(tmp_path: Path):
+    """Another process holds SQLite's write lock (BEGIN EXCLUSIVE) for seconds: the
+    recorder's writes wait or fail and are retried; every row of the session is stored."""
+    engine, treatment_id, link = _one_session(tmp_path)
+    recorder = Recorder(engine, link, interval_s=0.05, chunk_rows=100)
+    holder = textwrap.dedent(
+        f"""
+        import sqlite3, sys, time
+        db = sqlite3.connect({str(tmp_path / "rec.db")!r}, isolation_level=None)
+        db.execute("BEGIN EXCLUSIVE")
+        print("locked", flush=True)
+        sys.stdin.readline()  # until the test says so
+        db.execute("COMMIT")
+        """
+    )
+    try:
+        recorder.start()
+        first = recorder.begin(treatment_id)
+        time.sleep(0.5)
+        with subprocess.Popen(
+            [sys.executable, "-c", holder],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        ) as locker:
+            assert locker.stdin is not None and locker.stdout is not None
+            assert locker.stdout.readline().strip() == "locked"
+            time.sleep(0.5)  # a write that committed just before the lock is counted
+            written_before = recorder.stats.rows_written
+            time.sleep(1.5)  # inside the lock: nothing can be written
+            assert recorder.stats.rows_written == written_before
+            locker.stdin.write("release\n")
+            locker.stdin.flush()
+            assert locker.wait(10) == 0
+        time.sleep(1.0)
+        end = recorder.end()
+        time.sleep(0.3)
+    finally:
+        recorder.stop()
+        link.close()
+    assert recorder.stats.lost == 0
+    with Session(engine) as db:
+        assert stored_rows(db, treatment_id) == end - first > 1000
+        assert sequence_gaps(db, treatment_id) == []
+    engine.dispose()
+
+
+def test_a_full_disk_fails_the_writes_until_space_returns_and_loses_no_row(tmp_path: Path):
+    """SQLite's ``max_page_count`` pinned to the file's size makes every write that needs a
+    new page fail with SQLITE_FULL ("database or disk is full"), as a full filesystem does;
+    the recorder keeps the rows and writes them once the limit is lifted."""
+    engine, treatment_id, link = _one_session(tmp_path)
+    full = {"on": False}
+
+    @event.listens_for(engine, "checkout")
+    def _limit(dbapi_connection, _record, _proxy):  # type: ignore[no-untyped-def]
+        cursor = dbapi_connection.cursor()
+        pages = cursor.execute("PRAGMA page_count").fetchone()[0]
+        cursor.execute(f"PRAGMA max_page_count = {pages if full['on'] else 1_073_741_823}")
+        cursor.close()
+
+    recorder = Recorder(engine, link, interval_s=0.05, chunk_rows=100)
+    try:
+        recorder.start()
+        first = recorder.begin(treatment_id)
+        time.sleep(0.5)
+        engine.dispose()  # pooled connections pick up the limit at their next checkout
+        full["on"] = True
+        time.sleep(1.5)
+        assert recorder.stats.errors > 0
+        full["on"] = False
+        time.sleep(1.0)
+        end = recorder.end()
+        time.sleep(0.3)
+    finally:
+        recorder.stop()
+        link.close()
+    assert recorder.stats.lost == 0
+    with Session(engine) as db:
+        assert stored_rows(db, treatment_id) == end - first > 1000
         assert sequence_gaps(db, treatment_id) == []
     engine.dispose()
