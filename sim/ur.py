@@ -254,7 +254,7 @@ class TwinRobot:
         tau_rot = self._params.angular_damping_time_constant_s
         self._tau_damping = np.array([tau_lin] * 3 + [tau_rot] * 3)
         self._jac = np.zeros((6, model.nv))
-        self._J = self._jac[:, h.arm_qvel]
+        self._arm_qvel = h.arm_qvel
         self._A = np.zeros((6, 6))
         self._y = np.zeros(6)
         self._speed = np.zeros(6)
@@ -391,6 +391,13 @@ class TwinRobot:
             rotvec = frames.matrix_to_rotvec(R)
             self._pose = np.concatenate((self._d.site_xpos[self._h.tcp_site], rotvec))
         return self._pose.copy()
+
+    @property
+    def _arm_jacobian(self) -> FloatArray:
+        """The arm's columns of the TCP Jacobian (6, 6), a view of ``_jac``: taken anew on
+        each use, so that a deep copy of the twin (the experiments branch runs that way)
+        reads its own Jacobian, not a frozen copy of the original's."""
+        return self._jac[:, self._arm_qvel]
 
     def tcp_force(self) -> FloatArray:
         """Wrench (6,) [N, N·m] the tool applies at the TCP, base axes (:mod:`sim.ftsensor`)."""
@@ -756,7 +763,7 @@ class TwinRobot:
         mujoco.mj_comPos(m, d)
         self._pose = None
         mujoco.mj_jacSite(m, d, self._jac[:3], self._jac[3:], h.tcp_site)
-        self._speed = self._J @ d.qvel[h.arm_qvel]
+        self._speed = self._arm_jacobian @ d.qvel[h.arm_qvel]
         R_ft = d.site_xmat[h.ft_site].reshape(3, 3)
         sensors = d.sensordata
         self._sensor.sample(float(d.time), sensors[h.ft_force], sensors[h.ft_torque], R_ft)
@@ -866,7 +873,7 @@ class TwinRobot:
 
     def _solve_ik(self) -> None:
         """Joint speeds of the twist by damped least squares, scaled to the speed limit."""
-        J, A = self._J, self._A
+        J, A = self._arm_jacobian, self._A
         np.matmul(J, J.T, out=A)
         A.flat[::7] += self._params.ik_damping_m**2
         mujoco.mju_cholFactor(A, 0.0)

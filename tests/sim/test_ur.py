@@ -8,6 +8,7 @@ tool-on-environment (+ tool z = pressing into the head). Units: m, rad, s, N, NÂ
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import re
@@ -107,6 +108,21 @@ def test_paced_mode_gives_the_same_trajectory_as_lock_step():
         run(robot, 10)
         readings.append(np.concatenate([robot.tcp_pose(), robot.tcp_force()]))
     np.testing.assert_array_equal(readings[0], readings[1])
+
+
+def test_a_deep_copy_of_the_robot_moves_exactly_like_the_original():
+    """The experiments branch runs from deep copies of the twin: a copy must compute its own
+    Jacobian (IK, TCP speed) as it moves, not keep the one it had when copied."""
+    m, d = twin.home_scene()
+    original = ur.TwinRobot(m, d, seed=5)
+    run(original, 5)
+    clone = copy.deepcopy(original)
+    for robot in (original, clone):
+        robot.speed_l(np.array([0.04, -0.02, 0.03, 0.0, 0.0, 0.2]), 1.0, 0.0)
+        run(robot, 200)
+    np.testing.assert_array_equal(clone.tcp_pose(), original.tcp_pose())
+    np.testing.assert_array_equal(clone.tcp_speed(), original.tcp_speed())
+    assert np.linalg.norm(original.tcp_speed()[:3]) > 0.01
 
 
 # ----------------------------------------------------------------------------- Cartesian motion
