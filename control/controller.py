@@ -72,6 +72,7 @@ from control.safety import (
     Reaction,
     SafetyLimits,
     Workspace,
+    sphere_surface_distance,
 )
 from control.safety import SafetyVerdict as Verdict
 from control.segments import MotionPlan
@@ -392,11 +393,39 @@ def start_at_contact(
     )
 
 
-def _follow(plan: MotionPlan, tau: float, T: Transform, params: ControllerParams) -> SpeedL:
-    """``speedL`` that follows ``plan`` at plan time ``tau``: feed-forward plus correction."""
+FOLLOW_SPEED_MARGIN = 0.9
+"""A followed plan's linear speed command stays below this fraction of its speed zone's limit."""
+
+
+def follow_speed_cap(motion: MotionPhase, sphere_distance_m: float, limits: SafetyLimits) -> float:
+    """The fastest linear speed [m/s] a command that follows a plan may ask for:
+    :data:`FOLLOW_SPEED_MARGIN` × the limit of the speed zone the TCP is in (SAFETY 5, as the
+    supervisor's speed check defines the zones; contact and retract have no followed plan
+    and get the final-approach limit).
+
+    The plans cruise at 80 % of their zone's limit; only the correction toward a plan the robot
+    lags behind (a late cycle, ur_rtde's latency, the UR's acceleration limits) can ask for
+    more, and catching up must not carry the coil over its zone's limit.
+    """
+    if motion is MotionPhase.FREE:
+        near = not sphere_distance_m > limits.near_sphere_band_m  # NaN: the slower zone
+        limit = limits.speed_near_sphere_mps if near else limits.speed_free_mps
+    else:
+        limit = limits.speed_final_approach_mps
+    return FOLLOW_SPEED_MARGIN * limit
+
+
+def _follow(
+    plan: MotionPlan, tau: float, T: Transform, params: ControllerParams, cap_mps: float
+) -> SpeedL:
+    """``speedL`` that follows ``plan`` at plan time ``tau``: feed-forward plus correction,
+    the linear part scaled down to at most ``cap_mps`` [m/s] (:func:`follow_speed_cap`)."""
     sample = plan.pose_at(min(max(tau, 0.0), plan.duration))
     desired = sample.T_base_tool
     v = sample.velocity + params.position_gain * (desired[:3, 3] - T[:3, 3])
+    speed = math.sqrt(float(v @ v))
+    if speed > cap_mps:
+        v = v * (cap_mps / speed)
     w = sample.angular_velocity + params.rotation_gain * matrix_to_rotvec(
         desired[:3, :3] @ T[:3, :3].T
     )
@@ -563,10 +592,15 @@ def _step(
         # Stand still and freeze plan time: the plan resumes where it stopped.
         held = replace(state, plan_t0_s=state.plan_t0_s + params.period_s)
         return Step(held, (SpeedL(_STILL, params.speed_acceleration),), verdict)
-    if state.phase is Phase.APPROACH:
-        return _approach(state, verdict, measurement, tau, params)
-    if state.phase is Phase.ZEROING:
-        return _zeroing(state, verdict, measurement, tau, params)
+    if state.phase in (Phase.APPROACH, Phase.ZEROING):
+        cap = follow_speed_cap(
+            facts.motion,
+            sphere_surface_distance(T[:3, 3], sphere_centre, setup.sphere_radius),
+            params.safety,
+        )
+        if state.phase is Phase.APPROACH:
+            return _approach(state, verdict, measurement, tau, params, cap)
+        return _zeroing(state, verdict, measurement, tau, params, cap)
     if state.phase is Phase.CONTACT and contact_step is not None:
         return Step(
             state,
@@ -683,6 +717,7 @@ def _approach(
     measurement: Measurement,
     tau: float,
     params: ControllerParams,
+    cap_mps: float,
 ) -> Step:
     plan = state.plan
     if not isinstance(plan, ApproachPlan):
@@ -728,7 +763,7 @@ def _approach(
                 "no contact within the overshoot past the target: the head is not where "
                 "navigation says (check registration and calibration)",
             )
-    return Step(state, (_follow(plan, tau, T, params),), verdict)
+    return Step(state, (_follow(plan, tau, T, params, cap_mps),), verdict)
 
 
 def _zeroing(
@@ -737,6 +772,7 @@ def _zeroing(
     measurement: Measurement,
     tau: float,
     params: ControllerParams,
+    cap_mps: float,
 ) -> Step:
     plan = state.plan
     if not isinstance(plan, ZeroingPlan):
@@ -766,4 +802,4 @@ def _zeroing(
             verdict,
             events=("force control started",),
         )
-    return Step(state, (_follow(plan, tau, measurement.T_base_tool, params),), verdict)
+    return Step(state, (_follow(plan, tau, measurement.T_base_tool, params, cap_mps),), verdict)

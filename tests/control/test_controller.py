@@ -13,11 +13,14 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from control import controller as ctl
 from control.commands import ForceMode, ForceModeStop, SetCompliance, SpeedL, StopL, ZeroFtSensor
 from control.errors import InvalidInput
 from control.frames import make_transform, matrix_to_ur_pose, rotation_with_z_axis, rotvec_to_matrix
+from control.safety import MotionPhase
 from control.tracker.protocol import MISSING_TOOL, ToolPose, ToolStatus, TrackerFrame
 
 PERIOD = 0.002
@@ -375,3 +378,53 @@ def test_the_per_cycle_state_copy_equals_dataclasses_replace():
     assert copied == expected
     assert copied is not state and state.t_prev_s != 1.25  # the input is left as it was
     assert not hasattr(ctl.ControllerState, "__post_init__")  # nothing that replace would run
+
+
+# ----------------------------------------------------------------------------- following a plan
+
+
+def _facing_plan():
+    from control import trajectory as tr
+
+    R = rotation_with_z_axis(np.array([-1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]))
+    T = make_transform(R, [0.4, 0.0, 0.0])
+    limits = tr.ApproachLimits()
+    return tr.plan_approach(T, [0.0, 0.0, 0.08], np.zeros(3), 0.1, up_base=UP, limits=limits)
+
+
+def test_the_follow_cap_is_nine_tenths_of_the_zone_limit_and_the_slower_zone_on_nan():
+    limits = ctl.ControllerParams().safety
+    free = MotionPhase.FREE
+    far = ctl.follow_speed_cap(free, limits.near_sphere_band_m + 0.01, limits)
+    near = ctl.follow_speed_cap(free, limits.near_sphere_band_m, limits)
+    assert far == pytest.approx(0.9 * limits.speed_free_mps)
+    assert near == pytest.approx(0.9 * limits.speed_near_sphere_mps)
+    assert ctl.follow_speed_cap(free, math.nan, limits) == near
+    final = ctl.follow_speed_cap(MotionPhase.FINAL_APPROACH, 1.0, limits)
+    assert final == pytest.approx(0.9 * limits.speed_final_approach_mps)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    fraction=st.floats(0.0, 1.0),
+    lag=st.lists(st.floats(-0.05, 0.05), min_size=3, max_size=3),
+    cap=st.floats(0.001, 0.3),
+)
+def test_following_a_plan_never_asks_for_more_than_the_cap_however_far_behind(fraction, lag, cap):
+    """A robot lagging its plan by up to 50 mm (late cycles, latency) is brought back no
+    faster than the cap; the direction toward the plan is kept."""
+    plan = _facing_plan()
+    tau = fraction * plan.duration
+    T = plan.pose_at(tau).T_base_tool.copy()
+    T[:3, 3] += np.array(lag)
+    params = ctl.ControllerParams()
+    command = ctl._follow(plan, tau, T, params, cap)
+    v = command.twist_base[:3]
+    assert np.linalg.norm(v) <= cap * (1 + 1e-12)
+    uncapped = ctl._follow(plan, tau, T, params, math.inf).twist_base[:3]
+    if np.linalg.norm(uncapped) > 0:
+        np.testing.assert_allclose(
+            v / max(np.linalg.norm(v), 1e-300),
+            uncapped / np.linalg.norm(uncapped),
+            atol=1e-9,
+        )
