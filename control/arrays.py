@@ -148,6 +148,28 @@ def as_positive(value: float, name: str) -> float:
     return as_float(value, name, low=0.0, low_open=True)
 
 
+def int_field(params: object, name: str, *, low: int, high: int | None = None) -> int:
+    """Validate the integer attribute ``name`` of a frozen dataclass (``__post_init__``).
+
+    A bool, a float (even ``3.0``), NaN or anything outside ``[low, high]`` (``high`` None: no
+    upper bound) is refused; the error names ``ClassName.field`` and the allowed range.
+
+    Raises:
+        InvalidInput: not an int in range.
+    """
+    value = getattr(params, name)
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, int | np.integer)
+        or value < low
+        or (high is not None and value > high)
+    ):
+        allowed = f"an int >= {low}" if high is None else f"an int in [{low}, {high}]"
+        raise InvalidInput(f"{type(params).__name__}.{name} must be {allowed}, got {value!r}")
+    object.__setattr__(params, name, int(value))
+    return int(value)
+
+
 def float_field(
     params: object,
     name: str,

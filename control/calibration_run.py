@@ -59,7 +59,16 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from control.arrays import ArrayLike, FloatArray, Transform, Vec3, as_array, as_float, float_field
+from control.arrays import (
+    ArrayLike,
+    FloatArray,
+    Transform,
+    Vec3,
+    as_array,
+    as_float,
+    float_field,
+    int_field,
+)
 from control.calibration import CalibrationSample
 from control.calibration_poses import (
     MIN_SAMPLES,
@@ -121,15 +130,6 @@ FINAL_STAGES = frozenset(
 def _positive(params: object, name: str, high: float) -> float:
     """A parameter field in (0, ``high``], stored as a float (control.arrays.float_field)."""
     return float_field(params, name, low=0.0, low_open=True, high=high)
-
-
-def _count_field(params: object, name: str, low: int, high: int) -> int:
-    value = getattr(params, name)
-    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
-        raise InvalidInput(
-            f"{type(params).__name__}.{name} must be an int in [{low}, {high}], got {value!r}"
-        )
-    return value
 
 
 @dataclass(frozen=True)
@@ -217,7 +217,7 @@ class CalibrationRunParams:
         _positive(self, "rotation_gain", 20.0)
         settle = float_field(self, "settle_s", low=0.0, high=10.0)
         _positive(self, "rest_speed_mps", 0.01)
-        _count_field(self, "frames_per_pose", 1, MAX_FRAMES_PER_POSE)
+        int_field(self, "frames_per_pose", low=1, high=MAX_FRAMES_PER_POSE)
         _positive(self, "position_tolerance_m", 5e-3)
         _positive(self, "angle_tolerance_rad", math.radians(1.0))
         wait = _positive(self, "marker_wait_s", 60.0)
@@ -228,7 +228,7 @@ class CalibrationRunParams:
                 f"({settle + wait:g} s) so that an unseen marker skips a pose before it times "
                 f"out, got {timeout:g}"
             )
-        _count_field(self, "min_samples", MIN_SAMPLES, 1000)
+        int_field(self, "min_samples", low=MIN_SAMPLES, high=1000)
         _positive(self, "force_abort_n", self.safety.force_abort_n)
         float_field(self, "speed_abort_mps", low=speed, high=self.safety.speed_free_mps)
         _positive(self, "stop_deceleration_mps2", 2.0)

@@ -42,7 +42,7 @@ from functools import cached_property
 
 import numpy as np
 
-from control.arrays import FloatArray, Transform, Vec3, as_array, as_vec3, float_field
+from control.arrays import FloatArray, Transform, Vec3, as_array, as_vec3, float_field, int_field
 from control.commands import (
     Command,
     ForceMode,
@@ -203,11 +203,7 @@ class ControllerParams:
         ):
             float_field(self, name, low=0.0, low_open=True)
         for name, high in (("contact_baseline_cycles", 100), ("contact_confirm_cycles", 50)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= high:
-                raise InvalidInput(
-                    f"ControllerParams.{name} must be an integer in [1, {high}], got {value!r}"
-                )
+            int_field(self, name, low=1, high=high)
         if not self.retract_distance_m >= self.safety.retract_distance_min_m:
             raise InvalidInput(
                 "ControllerParams.retract_distance_m must be at least the safety minimum "

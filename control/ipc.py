@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from control import session
-from control.arrays import FloatArray, Transform, as_vec3, float_field
+from control.arrays import FloatArray, Transform, as_vec3, float_field, int_field
 from control.calibration_run import CalibrationRunParams
 from control.controller import ControllerParams, Setup
 from control.errors import InvalidInput
@@ -64,6 +64,8 @@ class Prepare:
     target_id: int
 
     def __post_init__(self) -> None:
+        for name in ("calibration_id", "registration_id", "target_id"):
+            int_field(self, name, low=0)
         if not isinstance(self.setup, Setup):
             raise InvalidInput(f"Prepare.setup must be a Setup, got {type(self.setup).__name__}")
         if not isinstance(self.params, ControllerParams):
@@ -83,6 +85,13 @@ class RequestPlan:
 
     plan_id: int
     start_in_contact: bool = False
+
+    def __post_init__(self) -> None:
+        int_field(self, "plan_id", low=0)
+        if not isinstance(self.start_in_contact, bool):
+            raise InvalidInput(
+                f"RequestPlan.start_in_contact must be a bool, got {self.start_in_contact!r}"
+            )
 
 
 DIGITIZE_POINTS = ("nasion", "lpa", "rpa", "forehead", "inion", "vertex", "scalp")
@@ -125,10 +134,8 @@ class Digitize:
             )
         tip = as_vec3(self.tip_stylus, "Digitize.tip_stylus")
         object.__setattr__(self, "tip_stylus", (float(tip[0]), float(tip[1]), float(tip[2])))
-        if isinstance(self.frames, bool) or not isinstance(self.frames, int):
-            raise InvalidInput(f"Digitize.frames must be an int, got {self.frames!r}")
-        if not 1 <= self.frames <= 120:
-            raise InvalidInput(f"Digitize.frames must be in [1, 120], got {self.frames}")
+        int_field(self, "request_id", low=0)
+        int_field(self, "frames", low=1, high=120)
         float_field(self, "timeout_s", low=0.0, high=30.0, low_open=True)
         float_field(self, "max_spread_m", low=0.0, high=0.01, low_open=True)
 
@@ -156,6 +163,7 @@ class Calibrate:
     params: CalibrationRunParams = field(default_factory=CalibrationRunParams)
 
     def __post_init__(self) -> None:
+        int_field(self, "run_id", low=0)
         if not isinstance(self.params, CalibrationRunParams):
             raise InvalidInput(
                 f"Calibrate.params must be CalibrationRunParams, got {type(self.params).__name__}"
@@ -178,6 +186,9 @@ class Envelope:
 
     command_id: int
     command: Command
+
+    def __post_init__(self) -> None:
+        int_field(self, "command_id", low=0)
 
 
 class EventKind(enum.StrEnum):
