@@ -360,9 +360,9 @@ def test_a_force_rise_held_for_the_confirm_cycles_is_a_contact():
 
 
 def test_contact_detection_parameters_are_validated():
-    with pytest.raises(InvalidInput, match="contact_confirm_cycles must be an integer"):
+    with pytest.raises(InvalidInput, match=r"contact_confirm_cycles must be an int in \[1, 50\]"):
         ctl.ControllerParams(contact_confirm_cycles=0)
-    with pytest.raises(InvalidInput, match="contact_baseline_cycles must be an integer"):
+    with pytest.raises(InvalidInput, match=r"contact_baseline_cycles must be an int in \[1, 100\]"):
         ctl.ControllerParams(contact_baseline_cycles=2.5)  # type: ignore[arg-type]
 
 
