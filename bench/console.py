@@ -1,9 +1,9 @@
 """A real console for benches and end-to-end tests: ``coilpilot serve`` in a subprocess, and
 a small REST client that drives it like an operator's browser would.
 
-:class:`ConsoleProcess` starts ``python -m server.cli serve`` on the twin (robot and tracker
-forced to ``twin``, every inherited ``COILPILOT_*`` variable dropped, so a bench can never
-reach a real robot or another database) on free loopback ports with the given data
+:class:`ConsoleProcess` starts ``python -m server.cli serve`` on the simulator (robot ``twin``
+or ``ur-emulator``, tracker ``twin``, every inherited ``COILPILOT_*`` variable dropped, so a
+bench can never reach a real robot or another database) on free loopback ports with the given data
 directory, waits for ``GET /api/v1/health`` to say ``ok``, and stops it with SIGTERM (the
 lifespan stops the worker, the robot made safe) or kills it with SIGKILL (a crash: the worker
 is orphaned and stops the robot by its own server-heartbeat check). It can start again on the
@@ -39,6 +39,7 @@ import numpy as np
 import numpy.typing as npt
 
 from control.errors import CoilPilotError, InvalidInput
+from server import backends
 
 HEARTBEAT_INTERVAL_S = 0.25
 """How often the lock holder's console beats (the server wants 0.25-0.5 s; 1 s is stale)."""
@@ -92,6 +93,9 @@ class ConsoleProcess:
         live_rate_hz: the live stream's telemetry rate per client [Hz], 1-60.
         log_dir: where the server's output goes; None: ``data_dir``.
         start_timeout_s: how long :meth:`start` waits for a healthy console [s].
+        robot: the ``--robot`` the console runs with: ``twin`` (the twin in the worker, the
+            default here: fast and steady under load) or ``ur-emulator[:<address>]`` (the
+            production code path through ur_rtde and OpenIGTLink).
     """
 
     def __init__(
@@ -102,6 +106,7 @@ class ConsoleProcess:
         live_rate_hz: float = 30.0,
         log_dir: Path | None = None,
         start_timeout_s: float = 120.0,
+        robot: str = "twin",
     ) -> None:
         if not 1.0 <= live_rate_hz <= 60.0:
             raise InvalidInput(f"live_rate_hz must be in [1, 60] Hz, got {live_rate_hz:g}")
@@ -110,6 +115,9 @@ class ConsoleProcess:
         self.data_dir, self.admin_password = Path(data_dir), admin_password
         self.live_rate_hz, self.start_timeout_s = float(live_rate_hz), start_timeout_s
         self.log_dir = self.data_dir if log_dir is None else Path(log_dir)
+        if backends.parse_robot(robot).kind not in ("twin", "ur-emulator"):
+            raise InvalidInput(f"robot must be twin or ur-emulator[:<address>], got {robot!r}")
+        self.robot = robot
         self.port, self.viser_port = free_port(), free_port()
         self._process: subprocess.Popen[bytes] | None = None
         self._starts = 0
@@ -163,7 +171,7 @@ class ConsoleProcess:
         command = [
             sys.executable, "-m", "server.cli", "serve", "--host", "127.0.0.1",
             "--port", str(self.port), "--data-dir", str(self.data_dir),
-            "--robot", "twin", "--tracker", "twin",
+            "--robot", self.robot, "--tracker", "twin",
         ]  # fmt: skip
         with self.log_file.open("wb") as log:
             self._process = subprocess.Popen(

@@ -33,6 +33,7 @@ import logging
 import math
 import os
 import queue
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -167,6 +168,22 @@ class _Digitizing:
     deadline_s: float
     last_frame: int
     tips: list[FloatArray] = field(default_factory=list)
+
+
+CLEANUP_LIMIT_S = 15.0
+"""[s] the most the worker's final clean-up (make the robot safe, close robot and tracker)
+may take before the process exits anyway (:func:`_exit_stuck`)."""
+
+
+def _exit_stuck() -> None:
+    """End the process now: its clean-up hangs (an unreachable robot)."""
+    _log.error(
+        "the worker's clean-up did not finish within %g s (robot unreachable?): exiting; the "
+        "robot's own watchdog stops its program",
+        CLEANUP_LIMIT_S,
+    )
+    logging.shutdown()
+    os._exit(70)
 
 
 class _Stopping(Exception):
@@ -899,6 +916,10 @@ def worker_main(
 
     try:
         scheduling = _realtime(config.realtime_priority)
+        # A full collection holds the GIL for tens of milliseconds: done before the robot
+        # connects, since from then on the robot's watchdog must be kicked (a collection
+        # after connecting stopped a UR program whose watchdog allows 100 ms).
+        gc.collect()
         robot, tracker = factory()
         worker = Worker(robot, tracker, config, ring, commands, events, server_beat, worker_beat)
         report(
@@ -910,8 +931,8 @@ def worker_main(
             session=session_summary(worker.session),
         )
         # What exists now lives as long as the process: keep it out of the collector's
-        # work, so that a full collection in the loop scans only what the loop made.
-        gc.collect()
+        # work, so that a full collection in the loop scans only what the loop made
+        # (freezing does not traverse: it takes no time).
         gc.freeze()
         while worker.running:
             t = robot.init_period()
@@ -926,11 +947,19 @@ def worker_main(
         if not isinstance(exc, Exception):
             raise
     finally:
+        # Making the robot safe must not keep the process alive for ever: against an
+        # unreachable robot ur_rtde retries connecting inside these calls (an orphaned worker
+        # whose robot link died with the server spun at real-time priority for minutes). The
+        # robot's own watchdog has stopped it by then.
+        deadline = threading.Timer(CLEANUP_LIMIT_S, _exit_stuck)
+        deadline.daemon = True
+        deadline.start()
         if robot is not None:
             make_safe(robot)
             _close(robot.close, "robot")
         if tracker is not None:
             _close(tracker.close, "tracker")
+        deadline.cancel()
         report(EventKind.EXIT, "worker stopped; robot made safe")
         ring.close()
 

@@ -51,6 +51,12 @@ command stops the program) instead of URConfig's 50 Hz. The emulator shares this
 cores with the console, the worker and often a test suite; at 50 Hz a 20 ms stall of the
 worker process (its start-up, a loaded CI machine) stopped the program, which on a UR
 controller with its own cores would not happen."""
+EMULATOR_STALE_AFTER_S = 0.25
+"""RTDE data older than this marks the link down against the emulator (URConfig's 50 ms for a
+UR). The emulator is a Python process that a loaded machine deschedules for 100-200 ms at a
+time (its "fell behind" warnings); at 50 ms URRobot saw the link down, stopped kicking the
+watchdog by design, and the emulator's watchdog then stopped the program. The worker's own
+checks (loop overrun, stale tracking) are unchanged."""
 TRACKER_FORMS = "twin, openigtlink:<host>:<port> or ndi:<host>"
 
 
@@ -186,7 +192,11 @@ def build(spec: BackendSpec) -> tuple[Robot, Tracker]:
 
         config = URConfig(host=spec.robot.host or "")
         if spec.robot.kind == "ur-emulator":
-            config = replace(config, watchdog_min_frequency_hz=EMULATOR_WATCHDOG_HZ)
+            config = replace(
+                config,
+                watchdog_min_frequency_hz=EMULATOR_WATCHDOG_HZ,
+                stale_after_s=EMULATOR_STALE_AFTER_S,
+            )
         robot = URRobot.open(config)
     try:
         return robot, _tracker(spec, twin)

@@ -652,8 +652,10 @@ class URRobot:
         return True
 
     def reconnect(self) -> bool:
-        """Reconnect whichever interface is disconnected (ur_rtde's control reconnect
-        re-uploads the script) and re-apply damping, gain scaling and the watchdog (blocking).
+        """Reconnect whichever interface is disconnected, re-upload the control script when
+        the program is not running (the RTDE watchdog stopped it while the link was down; an
+        interface ur_rtde reconnected by itself in the background does not restart it), and
+        re-apply damping, gain scaling and the watchdog (blocking).
 
         Returns:
             False if an interface could not reconnect (the link stays down) or the robot is
@@ -683,8 +685,23 @@ class URRobot:
                 return self._refuse(name, "failed (robot unreachable); the link stays down")
         self._link_error = None
         self._last_timestamp, self._last_data_s = math.nan, self._clock()
+        if not self._program_playing(receive):
+            # The program stopped while the link was down (the RTDE watchdog does that) and
+            # ur_rtde's own reconnect, done in the background, does not restart it.
+            call = "reuploadScript"
+            if not self._check(call, self._invoke(call, control.reuploadScript)):
+                return False
+            self._await_program()
         self._apply_settings(control, "reconnect")
         return True
+
+    def _program_playing(self, receive: ReceiveInterface) -> bool:
+        """Whether RTDE reports the runtime state PLAYING (False when it cannot be read)."""
+        try:
+            return bool(receive.getRuntimeState() == RuntimeState.PLAYING)
+        except Exception as exc:
+            self._mark_lost("getRuntimeState", exc)
+            return False
 
     def poll_events(self) -> tuple[RobotEvent, ...]:
         """Read :meth:`status` and return what changed since the previous poll.

@@ -17,7 +17,11 @@ reads its name and register offset (0, or 24 with ``FLAG_UPPER_RANGE_REGISTERS``
   (``TwinRobot.reupload_script``), the async progress register reset, ready.
 * **Watchdog** (``setWatchdog``, ``rtde_set_watchdog(..., "stop")``): the program stops when
   no RTDE input package updating the command register arrives for ``1/f`` s of twin time.
-  As in the twin, time inside a blocking command counts as kicked (unverified on a UR).
+  As in the twin, time inside a blocking command counts as kicked (unverified on a UR). Time
+  the emulator itself was away (its cycles more than ``STALL_S`` apart: a loaded machine
+  descheduled it, and its RTDE reader with it) does not count as the client's silence, nor
+  does input that has arrived but is still unread (the reader thread starved): a UR
+  controller has its own cores and never stalls like that.
 * A command the twin refuses (its ``last_error``) is a runtime error: the program stops and
   the arm brakes, so that ur_rtde's call fails instead of reporting success. Commands the
   twin cannot do (moveJ, speedJ, servoJ, ...) are refused that way with a warning naming
@@ -175,6 +179,11 @@ def parse_program(text: str) -> Program:
     return Program(match.group(1), value)
 
 
+STALL_S = 0.01
+"""[s] cycles of the emulator further apart than this (5 periods) mean the emulator itself was
+descheduled; that time is not counted against the client's watchdog."""
+
+
 class ScriptMachine:
     """The running control script on a twin robot (module docstring).
 
@@ -219,6 +228,7 @@ class ScriptMachine:
         self._watchdog_s = math.inf
         self._last_update = -1
         self._last_kick_s = self._now()
+        self._last_step_s = self._last_kick_s
         self._warned: set[str] = set()
         self._write_async_progress(_ASYNC_FINISHED)
         self._ints[0] = 1  # signal_ready
@@ -251,13 +261,21 @@ class ScriptMachine:
         if self._running:
             self._end(reason, error=False)
 
-    def step(self, inputs: Mapping[str, object], updates: Mapping[str, int]) -> None:
+    def step(
+        self,
+        inputs: Mapping[str, object],
+        updates: Mapping[str, int],
+        input_waiting: Callable[[], bool] | None = None,
+    ) -> None:
         """One cycle of the script's main loop on the latest RTDE inputs.
 
         Args:
             inputs: RTDE input values by field name (the registers).
             updates: per field, how many input packages have written it so far (the
                 watchdog's kicks).
+            input_waiting: asked before the watchdog stops the program: True when input
+                the client sent is still unread (the emulator's reader was starved of CPU),
+                which is not the client's silence.
         """
         if not self._running:
             return
@@ -268,10 +286,16 @@ class ScriptMachine:
             self._stop_reason = robot.stop_reason or robot.last_error
             _log.warning("program stopped by the controller: %s", self._stop_reason)
             return
+        away = now - self._last_step_s
+        self._last_step_s = now
+        if away > STALL_S:  # the emulator was not running: not the client's silence
+            self._last_kick_s += away
         count = updates.get(self._cmd_name, 0)
         if count != self._last_update:
             self._last_update, self._last_kick_s = count, now
-        elif now - self._last_kick_s > self._watchdog_s:
+        elif now - self._last_kick_s > self._watchdog_s and not (
+            input_waiting is not None and input_waiting()
+        ):
             self._end(
                 f"watchdog: no RTDE input for {now - self._last_kick_s:.3f} s (limit "
                 f"{self._watchdog_s:.3f} s): program stopped",

@@ -21,6 +21,7 @@ import dataclasses
 import enum
 import functools
 import logging
+import select
 import socket
 import struct
 import threading
@@ -257,6 +258,16 @@ class UREmulator:
 
     # ------------------------------------------------------------------ the control loop
 
+    def _rtde_input_waiting(self) -> bool:
+        """Whether an RTDE connection has received bytes its reader has not read yet."""
+        with self._shared.lock:
+            sockets = list(self._shared.rtde_sockets)
+        try:
+            readable, _, _ = select.select(sockets, [], [], 0.0)
+        except (OSError, ValueError):  # a socket closed meanwhile
+            return False
+        return bool(readable)
+
     def _cycle(self) -> None:
         """One cycle of the running program on the latest inputs."""
         machine = self._machine
@@ -265,7 +276,7 @@ class UREmulator:
         with self._shared.lock:
             inputs = dict(self._shared.inputs)
             updates = dict(self._shared.updates)
-        machine.step(inputs, updates)
+        machine.step(inputs, updates, self._rtde_input_waiting)
         if not machine.running:
             self._program_running = False
             self._publish()

@@ -254,9 +254,21 @@ def test_reconnect_reconnects_the_dropped_interfaces_then_reapplies_the_settings
         "reconnect",
         "isConnected",
         "reconnect",
+        "getRuntimeState",  # PLAYING: the program survived the drop
         *SETTINGS,
     ]
     assert [s for s, _, _ in rig.calls[mark : mark + 4]] == ["receive"] * 2 + ["control"] * 2
+
+
+def test_reconnect_reuploads_a_program_the_drop_stopped_before_the_settings():
+    """The RTDE watchdog stops the program while the link is down; ur_rtde's background
+    reconnect does not restart it, so reconnect() re-uploads it first."""
+    robot, rig = connected()
+    rig.receive.queued["getRuntimeState"] = [int(RuntimeState.STOPPED)]
+    mark = rig.mark()
+    assert robot.reconnect() is True
+    assert rig.names(mark) == ["isConnected", "reuploadScript", *SETTINGS]
+    assert robot.settings_confirmed
 
 
 def test_reconnect_leaves_connected_interfaces_alone():
