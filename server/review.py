@@ -12,6 +12,9 @@ wait for a slow download), :func:`export_rows` turns blocks of rows into text ch
 most :data:`BLOCK_ROWS` rows. A 30-minute session (900 000 rows) never exists as one string
 or one array.
 
+Downloads: :class:`ExportTickets` hands out one-time download tickets (the browser downloads
+an export through a plain link, never holding it in memory).
+
 Errors: :class:`UnknownSession` for an id with no session; :class:`~control.errors.InvalidInput`
 naming the parameter and what is allowed for a bad selection, field list or point count.
 """
@@ -19,10 +22,15 @@ naming the parameter and what is allowed for a bad selection, field list or poin
 from __future__ import annotations
 
 import csv
+import hashlib
+import hmac
 import io
 import json
 import math
-from collections.abc import Iterable, Iterator, Sequence
+import secrets
+import threading
+import time
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, Literal
 
@@ -65,6 +73,131 @@ Rows = npt.NDArray[np.void]
 
 class UnknownSession(InvalidInput):
     """No treatment session has the id asked for (HTTP 404)."""
+
+
+# --------------------------------------------------------------------------- tickets
+
+TICKET_LIFETIME_S = 60.0
+"""A download ticket is refused this long after it was made [s]."""
+MAX_TICKETS = 1024
+"""Tickets kept at once; making one more forgets the oldest."""
+MAX_TICKET_CHARS = 64
+"""Longer ticket strings are refused without a lookup (tickets have 43 characters)."""
+ExportKind = Literal["csv", "json", "tsv", "bids"]
+
+
+@dataclass(frozen=True)
+class ExportRequest:
+    """What one ticket downloads: a session's rows in a format (see ``GET .../telemetry``),
+    or its BIDS zip at ``rate_hz``.
+
+    Attributes:
+        treatment_id: the session.
+        kind: ``csv``, ``tsv``, ``json`` (the telemetry export) or ``bids`` (the zip).
+        selection: the rows (for ``bids`` only its ``rate_hz`` counts, 50 Hz if None).
+        fields: the column names asked for; None: every column.
+    """
+
+    treatment_id: int
+    kind: ExportKind
+    selection: Selection
+    fields: tuple[str, ...] | None = None
+
+
+@dataclass(frozen=True)
+class _Ticket:
+    request: ExportRequest
+    login_token: str
+    expires_mono_s: float
+
+
+class TicketRefused(InvalidInput):
+    """A download ticket that is unknown, used, expired, or for another session (HTTP 404)."""
+
+
+class ExportTickets:
+    """One-time download tickets, in this process's memory only, by their SHA-256.
+
+    A ticket is 32 random bytes (URL-safe text), made for one :class:`ExportRequest` by one
+    login (its bearer token, kept to check that login again at download), used at most once
+    and refused after ``lifetime_s``.
+
+    Args:
+        lifetime_s: a ticket's life [s], in (0, 60].
+        capacity: most tickets kept (the oldest forgotten first), >= 1.
+        clock: the monotonic clock [s] (tests pass their own).
+
+    Raises:
+        InvalidInput: a lifetime outside (0, 60] s or a capacity below 1.
+    """
+
+    def __init__(
+        self,
+        lifetime_s: float = TICKET_LIFETIME_S,
+        capacity: int = MAX_TICKETS,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if not 0.0 < lifetime_s <= TICKET_LIFETIME_S:
+            raise InvalidInput(
+                f"lifetime_s must be in (0, {TICKET_LIFETIME_S:g}] s, got {lifetime_s!r}"
+            )
+        if capacity < 1:
+            raise InvalidInput(f"capacity must be >= 1, got {capacity!r}")
+        self.lifetime_s = float(lifetime_s)
+        self._capacity = capacity
+        self._clock = clock
+        self._tickets: dict[bytes, _Ticket] = {}
+        self._lock = threading.Lock()
+
+    def issue(self, request: ExportRequest, login_token: str) -> str:
+        """A new ticket for ``request`` made by the login ``login_token`` (returned once)."""
+        ticket = secrets.token_urlsafe(32)
+        with self._lock:
+            self._forget_expired()
+            while len(self._tickets) >= self._capacity:
+                del self._tickets[next(iter(self._tickets))]
+            self._tickets[_sha256(ticket)] = _Ticket(
+                request, login_token, self._clock() + self.lifetime_s
+            )
+        return ticket
+
+    def redeem(self, ticket: str, treatment_id: int) -> tuple[ExportRequest, str]:
+        """Use ``ticket`` for session ``treatment_id``: its request and the login token that
+        made it. The ticket is gone afterwards, whatever the outcome.
+
+        Raises:
+            TicketRefused: unknown, used already, expired, or made for another session.
+        """
+        found = None
+        if ticket and len(ticket) <= MAX_TICKET_CHARS:
+            wanted = _sha256(ticket)
+            with self._lock:
+                self._forget_expired()
+                for digest in self._tickets:
+                    if hmac.compare_digest(digest, wanted):
+                        found = self._tickets.pop(digest)
+                        break
+        if found is None:
+            raise TicketRefused(
+                "this download link is not valid: it was used already, it expired "
+                f"({self.lifetime_s:g} s after it was made), or it was never made; "
+                "export again"
+            )
+        if found.request.treatment_id != treatment_id:
+            raise TicketRefused(
+                f"this download link is for session {found.request.treatment_id}, "
+                f"not {treatment_id}; export again"
+            )
+        return found.request, found.login_token
+
+    def _forget_expired(self) -> None:
+        now = self._clock()
+        for digest in [d for d, t in self._tickets.items() if t.expires_mono_s <= now]:
+            del self._tickets[digest]
+
+
+def _sha256(text: str) -> bytes:
+    return hashlib.sha256(text.encode()).digest()
 
 
 # --------------------------------------------------------------------------- columns

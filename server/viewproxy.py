@@ -13,6 +13,23 @@ single ``index.html``) over HTTP and its websocket (binary msgpack batches, subp
   both ways until either side closes, text and binary frames as they come, the close code
   and reason passed on to the other side.
 
+Isolation (web/README.md, "The 3D view and STOP"). The console embeds the view through a *view
+key* URL, ``/view/k/<key>/``: ``POST /api/v1/view/keys`` (any role, with the bearer token)
+returns it. Everything under that path is viser's, forwarded like the rest, and its HTML and
+other answers carry ``Content-Security-Policy: sandbox allow-scripts`` (the page embeds it in
+an ``<iframe sandbox="allow-scripts">`` too). A sandboxed document has an opaque origin, and
+Chromium (site isolation with sandboxed-frame isolation, checked on Chromium 150) renders it
+in a renderer process of its own: a frame of the view that takes seconds to render blocks
+that process, not the console page, its STOP button or its keys. An opaque origin sends no
+cookies and ``Origin: null``, hence the key in the path: 32 random bytes, kept in this
+process's memory only as its SHA-256 with the login token it was made with; every request
+under it checks that login again (a revoked or expired login ends the key), and a key lives
+at most :data:`VIEW_KEY_LIFETIME_S`. The key is redacted from the server's log like a token.
+viser's page is forwarded with one change there: a short script first in its ``<head>``
+(:data:`_WORKER_SHIM`): in an opaque-origin page Chromium does not start a module worker
+from a ``blob:`` URL, and viser's bundle (Vite's inline worker) falls back to a ``data:`` URL
+only when that fails at once, so the script makes it fail at once.
+
 Authentication. A browser iframe cannot send an ``Authorization`` header, so the page opens
 ``/view/?token=<token>``: a valid token is answered with ``303 See Other`` to the same path
 without the token, setting the cookie :data:`VIEW_COOKIE` (the token; ``HttpOnly``,
@@ -41,16 +58,24 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import hashlib
+import hmac
 import logging
 import re
+import secrets
+import threading
+import time
+from collections import OrderedDict
 from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Annotated, Any
 from urllib.parse import quote, urlencode, urlsplit
 
 import httpx
 import websockets.asyncio.client
 import websockets.exceptions
 import websockets.frames
-from fastapi import APIRouter, FastAPI, Request, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Depends, FastAPI, Request, WebSocket, WebSocketDisconnect, status
 from fastapi.responses import PlainTextResponse, RedirectResponse, Response
 from sqlalchemy import Engine
 from starlette.concurrency import run_in_threadpool
@@ -58,7 +83,8 @@ from starlette.requests import HTTPConnection
 from websockets.typing import Subprotocol
 
 from control.errors import InvalidInput
-from server.auth import Principal, principal_for
+from server.auth import Principal, principal_for, require
+from server.db.models import Role
 
 VIEW_COOKIE = "coilpilot_view"
 """The cookie that carries the token for the 3D view (path-scoped to the prefix)."""
@@ -94,18 +120,44 @@ _SECURITY_HEADERS = {
     "X-Content-Type-Options": "nosniff",
     "Content-Security-Policy": "frame-ancestors 'self'",
 }
+_SANDBOX_HEADERS = _SECURITY_HEADERS | {
+    "Content-Security-Policy": "sandbox allow-scripts; frame-ancestors 'self'",
+    "Referrer-Policy": "no-referrer",
+}
+"""Under a view key: the document is sandboxed (opaque origin, its own renderer process),
+and the key in its URL is never sent as a Referer."""
+
+VIEW_KEY_LIFETIME_S = 12 * 3600.0
+"""Longest life of a view key [s] (a login token's own lifetime; it ends earlier with it)."""
+
+MAX_VIEW_KEYS = 256
+"""View keys kept at once; making one more forgets the oldest (its view must reload)."""
+_KEY_SEGMENT = "k"
+_HEAD_TAG = re.compile(rb"<head[^>]*>", re.IGNORECASE)
+_WORKER_SHIM = (
+    b"<script>/* CoilPilot: in this sandboxed (opaque-origin) page Chromium cannot start a "
+    b"module worker from a blob: URL (it fails later, with no fallback); refused at once, "
+    b"viser's bundle starts the same worker from its data: URL instead. */"
+    b"(() => { const Native = window.Worker; window.Worker = class extends Native { "
+    b"constructor(url, options) { if (String(url).startsWith('blob:') && options "
+    b"&& options.type === 'module') { throw new DOMException('no module worker from a blob: "
+    b"URL in a sandboxed page', 'SecurityError'); } super(url, options); } }; })();</script>"
+)
+"""Put first into viser's page under a view key (module docstring)."""
 _UNAUTHORIZED = (
     "authentication required for the 3D view: open {prefix}/?token=<token> once, or send "
     "'Authorization: Bearer <token>'"
 )
-_TOKEN_IN_QUERY = re.compile(r"([?&]token=)[^&\s\"'#]*", re.IGNORECASE)
+_TOKEN_IN_QUERY = re.compile(r"([?&](?:token|ticket)=)[^&\s\"'#]*", re.IGNORECASE)
+_KEY_IN_PATH = re.compile(r"(/view/k/)[^/?\s\"'#]*")
 _CLOSE_REASON_BYTES = 123
 
 _log = logging.getLogger(__name__)
 
 
 class RedactTokens(logging.Filter):
-    """Replaces the value of every ``token=`` query parameter in a record by ``[redacted]``.
+    """Replaces the value of every ``token=`` and ``ticket=`` query parameter and every view
+    key in a ``/view/k/<key>`` path of a record by ``[redacted]``.
 
     Works on the format arguments one by one, so formatters that unpack ``record.args``
     (uvicorn's access formatter does) keep working.
@@ -121,7 +173,75 @@ class RedactTokens(logging.Filter):
 
 
 def _redact(text: str) -> str:
-    return _TOKEN_IN_QUERY.sub(r"\1[redacted]", text)
+    return _KEY_IN_PATH.sub(r"\1[redacted]", _TOKEN_IN_QUERY.sub(r"\1[redacted]", text))
+
+
+def _digest(secret: str) -> bytes:
+    return hashlib.sha256(secret.encode()).digest()
+
+
+@dataclass(frozen=True)
+class _Grant:
+    """One view key: the login it stands for and when it ends (monotonic clock [s])."""
+
+    token: str
+    expires_mono_s: float
+
+
+class ViewKeys:
+    """The view keys of one app, in memory only, by the SHA-256 of the key.
+
+    Args:
+        lifetime_s: how long a key lives at most [s], > 0.
+        capacity: most keys kept (the oldest is forgotten first), >= 1.
+        clock: the monotonic clock [s] (tests pass their own).
+
+    Raises:
+        InvalidInput: a non-positive lifetime or capacity.
+    """
+
+    def __init__(
+        self,
+        lifetime_s: float = VIEW_KEY_LIFETIME_S,
+        capacity: int = MAX_VIEW_KEYS,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if not lifetime_s > 0:
+            raise InvalidInput(f"lifetime_s must be > 0 s, got {lifetime_s!r}")
+        if capacity < 1:
+            raise InvalidInput(f"capacity must be >= 1, got {capacity!r}")
+        self.lifetime_s = float(lifetime_s)
+        self._capacity = capacity
+        self._clock = clock
+        self._grants: OrderedDict[bytes, _Grant] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def issue(self, token: str) -> str:
+        """A new key standing for the login ``token`` (returned once, kept only hashed)."""
+        key = secrets.token_urlsafe(32)
+        with self._lock:
+            self._forget_expired()
+            while len(self._grants) >= self._capacity:
+                self._grants.popitem(last=False)
+            self._grants[_digest(key)] = _Grant(token, self._clock() + self.lifetime_s)
+        return key
+
+    def token_for(self, key: str) -> str | None:
+        """The login token behind ``key`` while it lives, else None."""
+        if not key or len(key) > MAX_TOKEN_CHARS:
+            return None
+        wanted = _digest(key)
+        with self._lock:
+            self._forget_expired()
+            for digest, grant in self._grants.items():
+                if hmac.compare_digest(digest, wanted):
+                    return grant.token
+        return None
+
+    def _forget_expired(self) -> None:
+        now = self._clock()
+        for digest in [d for d, g in self._grants.items() if g.expires_mono_s <= now]:
+            del self._grants[digest]
 
 
 def _install_redaction() -> None:
@@ -160,11 +280,33 @@ def mount_view_proxy(
             f"trailing '/', got {prefix!r}"
         )
     _install_redaction()
-    proxy = _ViewProxy(upstream_port_getter, engine_getter, prefix)
+    proxy = _ViewProxy(upstream_port_getter, engine_getter, prefix, ViewKeys())
     router = APIRouter(tags=["3d-view"])
+    keyed = f"{prefix}/{_KEY_SEGMENT}/{{key}}"
+    for path in (keyed, keyed + "/{path:path}"):
+        router.add_api_route(
+            path, proxy.keyed_http, methods=["GET", "HEAD"], include_in_schema=False
+        )
+        router.add_api_websocket_route(path, proxy.keyed_websocket)
     for path in (prefix, prefix + "/{path:path}"):
         router.add_api_route(path, proxy.http, methods=["GET", "HEAD"], include_in_schema=False)
         router.add_api_websocket_route(path, proxy.websocket)
+    router.add_api_route(
+        f"/api/v1{prefix}/keys",
+        proxy.make_key,
+        methods=["POST"],
+        status_code=status.HTTP_201_CREATED,
+        summary="A view key: the URL of the 3D view for a sandboxed iframe",
+        responses={
+            201: {
+                "content": {
+                    "application/json": {
+                        "example": {"url": f"{prefix}/k/Xq3...Zk/", "expires_in_s": 43200}
+                    }
+                }
+            }
+        },
+    )
     app.include_router(router)
 
 
@@ -176,10 +318,68 @@ class _ViewProxy:
         upstream_port_getter: Callable[[], int],
         engine_getter: Callable[[], Engine],
         prefix: str,
+        keys: ViewKeys,
     ) -> None:
         self._port = upstream_port_getter
         self._engine = engine_getter
         self._prefix = prefix
+        self._keys = keys
+        # the route's dependency is built per instance so the signature stays typed
+        self.make_key = self._key_route()
+
+    def _key_route(self) -> Callable[..., dict[str, Any]]:
+        keys, prefix = self._keys, self._prefix
+
+        def make_key(
+            request: Request, user: Annotated[Principal, Depends(require(Role))]
+        ) -> dict[str, Any]:
+            """A view key for this login: the URL of the 3D view to embed in an
+            ``<iframe sandbox="allow-scripts">`` (its own renderer process, so the view's
+            rendering never blocks the console page). Shown once; lives while the login
+            does, at most 12 h."""
+            token = _credential(request)
+            if token is None:  # require() has checked a bearer header already
+                raise InvalidInput("a view key needs 'Authorization: Bearer <token>'")
+            key = keys.issue(token)
+            root = request.scope.get("root_path", "")
+            return {
+                "url": f"{root}{prefix}/{_KEY_SEGMENT}/{key}/",
+                "expires_in_s": int(keys.lifetime_s),
+            }
+
+        return make_key
+
+    async def _keyed_principal(self, key: str) -> Principal | None:
+        token = self._keys.token_for(key)
+        return None if token is None else await self._principal(token)
+
+    async def keyed_http(self, request: Request) -> Response:
+        """One GET/HEAD under a view key: 401 or viser's answer, sandboxed."""
+        key = str(request.path_params["key"])
+        path = str(request.path_params.get("path", ""))
+        if await self._keyed_principal(key) is None:
+            return _unauthorized(self._prefix)
+        if "path" not in request.path_params:  # the page needs its trailing slash
+            return RedirectResponse(_location(request, add_slash=True), status_code=307)
+        port = self._upstream_port()
+        if port is None:
+            return _bad_gateway("the 3D view is not running")
+        target = f"http://{UPSTREAM_HOST}:{port}/{quote(path, safe='/')}"
+        shim = _WORKER_SHIM if not path else None  # into viser's page only
+        return await _forward(request, target, _SANDBOX_HEADERS, inject=shim)
+
+    async def keyed_websocket(self, websocket: WebSocket) -> None:
+        """One websocket under a view key: refused (1008) or pumped to and from viser.
+
+        The sandboxed page sends ``Origin: null``; another site's origin is refused (it
+        cannot know the key, but nothing else has a reason to send one)."""
+        if websocket.headers.get("origin") != "null" and _cross_origin(websocket):
+            await websocket.close(code=1008, reason="the 3D view is served to its own origin")
+            return
+        if await self._keyed_principal(str(websocket.path_params["key"])) is None:
+            await websocket.close(code=1008, reason="authentication required")
+            return
+        await self._relay(websocket)
 
     async def _principal(self, secret: str | None) -> Principal | None:
         if not secret or len(secret) > MAX_TOKEN_CHARS:
@@ -207,7 +407,7 @@ class _ViewProxy:
         if port is None:
             return _bad_gateway("the 3D view is not running")
         target = f"http://{UPSTREAM_HOST}:{port}/{quote(path, safe='/')}"
-        return await _forward(request, target)
+        return await _forward(request, target, _SECURITY_HEADERS)
 
     async def _exchange(self, request: Request, token: str) -> Response:
         cookie_path = request.scope.get("root_path", "") + self._prefix
@@ -238,6 +438,10 @@ class _ViewProxy:
         if await self._principal(_credential(websocket)) is None:
             await websocket.close(code=1008, reason="authentication required")
             return
+        await self._relay(websocket)
+
+    async def _relay(self, websocket: WebSocket) -> None:
+        """Open viser's websocket and pump both ways (the caller has authenticated)."""
         port = self._upstream_port()
         if port is None:
             await _refuse_upstream(websocket, "the 3D view is not running")
@@ -310,8 +514,14 @@ class _TooLarge(Exception):
     """viser's answer exceeds MAX_ASSET_BYTES."""
 
 
-async def _forward(request: Request, target: str) -> Response:
+async def _forward(
+    request: Request, target: str, security: dict[str, str], *, inject: bytes | None = None
+) -> Response:
+    """viser's answer to ``target`` with the ``security`` headers; ``inject``: put this
+    markup first in an HTML answer's ``<head>`` (asked for uncompressed)."""
     headers = {k: v for k in _REQUEST_HEADERS if (v := request.headers.get(k)) is not None}
+    if inject is not None:
+        headers["accept-encoding"] = "identity"
     try:
         async with httpx.AsyncClient(timeout=HTTP_TIMEOUT, trust_env=False) as client:
             upstream = await client.send(
@@ -331,7 +541,13 @@ async def _forward(request: Request, target: str) -> Response:
         _log.warning("3D view: viser's answer to %s exceeds %d bytes", target, MAX_ASSET_BYTES)
         return _bad_gateway(f"the 3D view's answer is larger than {MAX_ASSET_BYTES} bytes")
     kept = {k: v for k in _RESPONSE_HEADERS if (v := upstream.headers.get(k)) is not None}
-    return Response(body, status_code=upstream.status_code, headers=kept | _SECURITY_HEADERS)
+    html = kept.get("content-type", "").startswith("text/html")
+    plain = kept.get("content-encoding", "identity").lower() == "identity"
+    if inject is not None and html and plain:
+        body, found = _HEAD_TAG.subn(lambda m: m.group(0) + inject, body, count=1)
+        if found:
+            kept.pop("etag", None)
+    return Response(body, status_code=upstream.status_code, headers=kept | security)
 
 
 async def _read_raw(upstream: httpx.Response) -> bytes:

@@ -12,6 +12,9 @@
   an operator or admin is confirmed by them, one made by an integration waits for an
   operator's ``POST /api/v1/targets/{id}/confirm`` before any session can use it.
 * ``GET /api/v1/targets`` (``subject_id``, ``registration_id`` filter), ``GET .../{id}``.
+* ``GET /api/v1/ten-twenty`` (every role): the 10-20 names ``POST /api/v1/targets`` takes
+  (control.tentwenty's, in its order), what each is and how it is constructed, and the old
+  aliases accepted.
 
 Every change goes to the hash-chained event log with the user.
 """
@@ -33,7 +36,7 @@ from control.errors import InvalidInput
 from control.landmarks import Landmarks
 from control.link import WorkerLink
 from control.registration import predicted_tre
-from control.tentwenty import TEN_TWENTY_NAMES
+from control.tentwenty import ALIASES, TEN_TWENTY_NAMES
 from server.auth import CurrentPrincipal, Principal, require
 from server.db.events import append_event
 from server.db.models import (
@@ -365,6 +368,84 @@ def _plain(value: Any) -> Any:
     if isinstance(value, list | tuple):
         return [_plain(v) for v in value]
     return value
+
+
+_MIDLINE = "of the midline arc, nasion to inion over the vertex"
+_PREAURICULAR = "of the preauricular arc, left to right preauricular point over Cz"
+_LEFT = "of the left half of the 10 % circumference (Fpz, T7, Oz), from Fpz"
+_RIGHT = "of the right half of the 10 % circumference (Fpz, T8, Oz), from Fpz"
+_F_ROW = "on the F row (the arc through F7, Fz, F8)"
+_P_ROW = "on the P row (the arc through P7, Pz, P8)"
+_TEN_TWENTY: dict[str, tuple[str, str]] = {
+    "Fpz": ("frontopolar, midline", f"10 % {_MIDLINE}"),
+    "Fz": ("frontal, midline", f"30 % {_MIDLINE}"),
+    "Cz": ("central, midline: the vertex", f"50 % {_MIDLINE}"),
+    "Pz": ("parietal, midline", f"70 % {_MIDLINE}"),
+    "Oz": ("occipital, midline", f"90 % {_MIDLINE}"),
+    "T7": ("temporal, left (old name T3)", f"10 % {_PREAURICULAR}"),
+    "C3": ("central, left (over the left motor cortex)", f"30 % {_PREAURICULAR}"),
+    "C4": ("central, right (over the right motor cortex)", f"70 % {_PREAURICULAR}"),
+    "T8": ("temporal, right (old name T4)", f"90 % {_PREAURICULAR}"),
+    "Fp1": ("frontopolar, left", f"10 % {_LEFT}"),
+    "F7": ("inferior frontal, left", f"30 % {_LEFT}"),
+    "P7": ("posterior temporal, left (old name T5)", f"70 % {_LEFT}"),
+    "O1": ("occipital, left", f"90 % {_LEFT}"),
+    "Fp2": ("frontopolar, right", f"10 % {_RIGHT}"),
+    "F8": ("inferior frontal, right", f"30 % {_RIGHT}"),
+    "P8": ("posterior temporal, right (old name T6)", f"70 % {_RIGHT}"),
+    "O2": ("occipital, right", f"90 % {_RIGHT}"),
+    "F3": ("frontal, left (the usual scalp mark of the left dorsolateral prefrontal cortex)",
+           f"midway between F7 and Fz {_F_ROW}"),
+    "F4": ("frontal, right (the right dorsolateral prefrontal mark)",
+           f"midway between Fz and F8 {_F_ROW}"),
+    "P3": ("parietal, left", f"midway between P7 and Pz {_P_ROW}"),
+    "P4": ("parietal, right", f"midway between Pz and P8 {_P_ROW}"),
+}  # fmt: skip
+"""Per name of control.tentwenty.TEN_TWENTY_NAMES: where it is, and its construction there
+(control.tentwenty's module docstring; every arc a plane section of the fitted surface)."""
+
+
+def ten_twenty_view() -> dict[str, Any]:
+    """The 10-20 positions the server computes, in control.tentwenty's order."""
+    return {
+        "positions": [
+            {"name": name, "what": _TEN_TWENTY[name][0], "construction": _TEN_TWENTY[name][1]}
+            for name in TEN_TWENTY_NAMES
+        ],
+        "aliases": dict(ALIASES),
+        "default": "F3",
+        "arcs": "every arc is a plane section of the fitted head surface, measured along it",
+    }
+
+
+@router.get(
+    "/ten-twenty",
+    responses={
+        200: {
+            "content": {
+                "application/json": {
+                    "example": {
+                        "positions": [
+                            {
+                                "name": "F3",
+                                "what": "frontal, left (the usual scalp mark of the left "
+                                "dorsolateral prefrontal cortex)",
+                                "construction": "midway between F7 and Fz on the F row (the "
+                                "arc through F7, Fz, F8)",
+                            }
+                        ],
+                        "aliases": {"T3": "T7"},
+                        "default": "F3",
+                    }
+                }
+            }
+        }
+    },
+)
+def get_ten_twenty(user: CurrentPrincipal) -> dict[str, Any]:
+    """The 10-20 names a target may use (control.tentwenty), what each is and how it is
+    constructed on the fitted head, and the old names accepted as aliases."""
+    return ten_twenty_view()
 
 
 @router.post("/targets", status_code=status.HTTP_201_CREATED)

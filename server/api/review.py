@@ -9,6 +9,9 @@ units and the report's definitions.
   session in at most ``points`` spans, for plotting;
 * ``GET /api/v1/sessions/{session_id}/report``: the summary figures;
 * ``GET /api/v1/sessions/{session_id}/events``: the session's event-log entries.
+* ``POST /api/v1/sessions/{session_id}/export/tickets``: a one-time download link for an
+  export (CSV, TSV, JSON or the BIDS zip), valid 60 s; ``GET .../export/download?ticket=``
+  (no bearer token: the ticket is the credential) streams that file once, as an attachment.
 
 404 for an unknown session; 422 for a bad parameter, naming it and what is allowed.
 """
@@ -17,14 +20,16 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Iterator
-from typing import Annotated, Any
+from typing import Annotated, Any, cast
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, status
 from fastapi.responses import Response, StreamingResponse
+from pydantic import BaseModel, Field
+from sqlalchemy import Engine
 from sqlmodel import Session
 
 from control.errors import InvalidInput
-from server.auth import Principal, require
+from server.auth import Principal, principal_for, require
 from server.bids import bids_archive
 from server.db.models import Role
 from server.live import json_safe
@@ -33,10 +38,16 @@ from server.review import (
     MAX_RATE_HZ,
     MIN_POINTS,
     ExportFormat,
+    ExportKind,
+    ExportRequest,
+    ExportTickets,
     Selection,
+    TicketRefused,
     UnknownSession,
     export_rows,
     overview_message,
+    require_session,
+    resolve_fields,
     session_events,
     session_report,
     session_rows,
@@ -92,10 +103,11 @@ _REPORT_EXAMPLE = {
 
 @contextlib.contextmanager
 def _http_errors() -> Iterator[None]:
-    """UnknownSession -> 404, InvalidInput (a bad parameter) -> 422, with the message."""
+    """UnknownSession, TicketRefused -> 404, InvalidInput (a bad parameter) -> 422, with the
+    message."""
     try:
         yield
-    except UnknownSession as exc:
+    except (UnknownSession, TicketRefused) as exc:
         raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from None
     except InvalidInput as exc:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
@@ -153,11 +165,22 @@ def get_telemetry(
     ] = None,
 ) -> StreamingResponse:
     """The session's telemetry rows (every column SI, unit in its name), streamed."""
-    engine = request.app.state.engine
     with _http_errors():
         selection = Selection(t_from=t_from, t_to=t_to, every=every, rate_hz=rate_hz)
-        blocks = session_rows(engine, session_id, selection)
-        chunks = export_rows(blocks, None if fields is None else fields.split(","), fmt=output)
+        columns = None if fields is None else tuple(fields.split(","))
+        return _rows_response(request.app.state.engine, session_id, selection, columns, output)
+
+
+def _rows_response(
+    engine: Engine,
+    session_id: int,
+    selection: Selection,
+    fields: tuple[str, ...] | None,
+    output: ExportFormat,
+) -> StreamingResponse:
+    """The rows of ``selection`` as a streamed CSV/TSV download or JSON."""
+    blocks = session_rows(engine, session_id, selection)
+    chunks = export_rows(blocks, fields, fmt=output)
     if output in ("csv", "tsv"):
         media = "text/csv" if output == "csv" else "text/tab-separated-values"
         return StreamingResponse(
@@ -271,9 +294,131 @@ def get_bids(
     """The session as a BIDS-like folder (server.bids): coil positions TSV + JSON sidecar
     (``CoilDriver: robot``), events TSV, dataset description."""
     with _http_errors():
-        data = bids_archive(request.app.state.engine, session_id, rate_hz)
+        return _bids_response(request.app.state.engine, session_id, rate_hz)
+
+
+def _bids_response(engine: Engine, session_id: int, rate_hz: float) -> Response:
     return Response(
-        data,
+        bids_archive(engine, session_id, rate_hz),
         media_type="application/zip",
         headers={"Content-Disposition": f'attachment; filename="session-{session_id}-bids.zip"'},
     )
+
+
+# --------------------------------------------------------------------------- download tickets
+
+BIDS_RATE_HZ = 50.0
+"""The BIDS export's rate when the ticket does not give one [Hz]."""
+
+
+class NewTicket(BaseModel):
+    """What the download link will download (the parameters of ``GET .../telemetry``, or
+    ``format: bids`` with ``rate_hz``)."""
+
+    format: ExportKind = "csv"
+    t_from: float | None = Field(default=None, allow_inf_nan=False, description="[s]")
+    t_to: float | None = Field(default=None, allow_inf_nan=False, description="[s]")
+    every: int | None = Field(default=None, ge=1)
+    rate_hz: float | None = Field(default=None, gt=0, le=MAX_RATE_HZ, allow_inf_nan=False)
+    fields: str | None = Field(default=None, description="comma-separated, as for /telemetry")
+
+
+def _tickets(request: Request) -> ExportTickets:
+    """The app's ticket store (made on first use; setdefault is atomic)."""
+    state = request.app.state
+    store = getattr(state, "export_tickets", None)
+    if store is None:
+        store = state._state.setdefault("export_tickets", ExportTickets())
+    return cast(ExportTickets, store)
+
+
+@router.post(
+    "/{session_id}/export/tickets",
+    status_code=status.HTTP_201_CREATED,
+    responses={
+        201: {
+            "content": {
+                "application/json": {
+                    "example": {
+                        "url": "/api/v1/sessions/7/export/download?ticket=Zx...",
+                        "filename": "session-7.csv",
+                        "expires_in_s": 60,
+                    }
+                }
+            }
+        },
+        404: _NOT_FOUND,
+        422: _BAD_PARAMETER,
+    },
+)
+def post_ticket(session_id: int, body: NewTicket, request: Request, user: Reader) -> dict[str, Any]:
+    """A one-time download link for an export of this session: valid 60 s, used once, only
+    while the login that made it is valid. The parameters are checked now."""
+    engine = request.app.state.engine
+    with _http_errors():
+        if body.format == "bids":
+            selection = Selection(rate_hz=BIDS_RATE_HZ if body.rate_hz is None else body.rate_hz)
+            fields = None
+        else:
+            selection = Selection(
+                t_from=body.t_from, t_to=body.t_to, every=body.every, rate_hz=body.rate_hz
+            )
+            fields = None if body.fields is None else tuple(body.fields.split(","))
+            resolve_fields(fields)
+        with Session(engine) as db:
+            require_session(db, session_id)
+    token = _bearer_token(request)
+    store = _tickets(request)
+    ticket = store.issue(ExportRequest(session_id, body.format, selection, fields), token)
+    suffix = "-bids.zip" if body.format == "bids" else f".{body.format}"
+    root = request.scope.get("root_path", "")
+    return {
+        "url": f"{root}/api/v1/sessions/{session_id}/export/download?ticket={ticket}",
+        "filename": f"session-{session_id}{suffix}",
+        "expires_in_s": int(store.lifetime_s),
+    }
+
+
+def _bearer_token(request: Request) -> str:
+    """The bearer token of a request that ``require`` has let through."""
+    return request.headers["authorization"].partition(" ")[2].strip()
+
+
+@router.get(
+    "/{session_id}/export/download",
+    responses={
+        200: {
+            "description": "The export as a download (Content-Disposition: attachment).",
+            "content": {"text/csv": {}, "application/json": {}, "application/zip": {}},
+        },
+        401: {"description": "The login that made the link is no longer valid."},
+        404: {"description": "The link was used, expired, never made, or is for another "
+              "session."},
+    },
+)  # fmt: skip
+def get_download(
+    session_id: int,
+    request: Request,
+    ticket: Annotated[str, Query(description="the one-time ticket of a download link")],
+) -> Response:
+    """Stream the export a ticket was made for, once. No bearer token: the ticket is the
+    credential (never logged: the server's log shows ``ticket=[redacted]``)."""
+    engine = request.app.state.engine
+    with _http_errors():
+        export, login_token = _tickets(request).redeem(ticket, session_id)
+    if principal_for(engine, login_token) is None:
+        raise HTTPException(
+            status.HTTP_401_UNAUTHORIZED,
+            "the login that made this download link is no longer valid (logged out, "
+            "expired or revoked): log in and export again",
+        )
+    with _http_errors():
+        if export.kind == "bids":
+            rate = BIDS_RATE_HZ if export.selection.rate_hz is None else export.selection.rate_hz
+            return _bids_response(engine, session_id, rate)
+        response = _rows_response(engine, session_id, export.selection, export.fields, export.kind)
+    if export.kind == "json":
+        response.headers["Content-Disposition"] = (
+            f'attachment; filename="session-{session_id}.json"'
+        )
+    return response

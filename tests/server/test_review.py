@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import logging
 import math
 import uuid
 from collections.abc import Iterator
@@ -37,6 +38,7 @@ from server.db.events import append_event
 from server.db.models import ApiToken, Role, Subject, TreatmentSession, User
 from server.db.telemetry import read_rows, write_chunk
 from server.security import new_token
+from server.viewproxy import RedactTokens
 
 postgres_cluster = postgres_fixture()
 empty_db_url = database_fixture()
@@ -761,3 +763,129 @@ def test_the_bids_export_has_the_coil_positions_their_sidecar_and_the_events(
     )
     trip = next(e for e in events if e["trial_type"] == "safety.trip")
     assert float(trip["onset"]) == pytest.approx(float(stored["t_s"][1500] - stored["t_s"][0]))
+
+
+# ----------------------------------------------------------------------------- download links
+
+
+def _link(api: TestClient, session_id: int, headers: dict[str, str], **body: Any) -> str:
+    made = api.post(f"/api/v1/sessions/{session_id}/export/tickets", json=body, headers=headers)
+    assert made.status_code == 201, made.text
+    assert made.json()["expires_in_s"] == 60
+    return str(made.json()["url"])
+
+
+def test_a_download_link_streams_the_export_once_as_an_attachment(api, tokens, signal_id):
+    params = {"t_from": 10.9, "t_to": 11.1, "every": 3}
+    url = _link(api, signal_id, tokens["reviewer"], format="csv", **params)
+    assert url.startswith(f"/api/v1/sessions/{signal_id}/export/download?ticket=")
+    direct = api.get(
+        f"/api/v1/sessions/{signal_id}/telemetry", params=params, headers=tokens["reviewer"]
+    )
+    downloaded = api.get(url)  # no bearer token: the ticket is the credential
+    assert downloaded.status_code == 200
+    assert downloaded.headers["content-disposition"] == (
+        f'attachment; filename="session-{signal_id}.csv"'
+    )
+    assert downloaded.content == direct.content and len(_parse_csv(downloaded.text)) > 0
+    again = api.get(url)
+    assert again.status_code == 404 and "used already" in again.json()["detail"]
+
+
+def test_json_and_bids_download_links_are_attachments_too(api, tokens, signal_id):
+    as_json = api.get(_link(api, signal_id, tokens["integration"], format="json", rate_hz=5))
+    assert as_json.status_code == 200
+    assert as_json.headers["content-disposition"].endswith(f'filename="session-{signal_id}.json"')
+    assert as_json.json()["rows"]
+    bids = api.get(_link(api, signal_id, tokens["operator"], format="bids", rate_hz=10))
+    assert bids.status_code == 200 and bids.headers["content-type"] == "application/zip"
+    assert bids.headers["content-disposition"].endswith(f'filename="session-{signal_id}-bids.zip"')
+
+
+def test_a_download_link_expires_after_its_lifetime(api, tokens, signal_id):
+    now = [100.0]
+    previous = getattr(api.app.state, "export_tickets", None)
+    api.app.state.export_tickets = review.ExportTickets(lifetime_s=60.0, clock=lambda: now[0])
+    try:
+        soon, late = (_link(api, signal_id, tokens["admin"], rate_hz=1) for _ in range(2))
+        now[0] += 59.9
+        assert api.get(soon).status_code == 200
+        now[0] += 0.1
+        refused = api.get(late)
+        assert refused.status_code == 404 and "expired (60 s" in refused.json()["detail"]
+    finally:
+        api.app.state.export_tickets = previous
+
+
+def test_a_download_link_is_refused_for_another_session_and_is_spent_by_the_try(
+    api, tokens, signal_id
+):
+    url = _link(api, signal_id, tokens["reviewer"], rate_hz=1)
+    other = url.replace(f"/sessions/{signal_id}/", f"/sessions/{signal_id + 1000}/")
+    refused = api.get(other)
+    assert refused.status_code == 404
+    assert f"for session {signal_id}, not {signal_id + 1000}" in refused.json()["detail"]
+    assert api.get(url).status_code == 404  # a guessed-at link is not a second chance
+
+
+def test_a_download_link_dies_with_the_login_that_made_it(api, engine, signal_id):
+    with Session(engine) as db:
+        user = User(name="leaving-reviewer", role=Role.REVIEWER.value)
+        db.add(user)
+        db.flush()
+        assert user.id is not None
+        token = new_token()
+        row = ApiToken(user_id=user.id, name="login-x", token_hash=token.digest, prefix="x")
+        db.add(row)
+        db.commit()
+        url = _link(api, signal_id, {"Authorization": f"Bearer {token.secret}"}, rate_hz=1)
+        row.revoked = True
+        db.add(row)
+        db.commit()
+    refused = api.get(url)
+    assert refused.status_code == 401 and "no longer valid" in refused.json()["detail"]
+
+
+def test_making_a_download_link_needs_a_login_and_valid_parameters(api, tokens, signal_id):
+    path = f"/api/v1/sessions/{signal_id}/export/tickets"
+    assert api.post(path, json={}).status_code == 401
+    assert api.post(path, json={}, headers={"Authorization": "Bearer cp_x"}).status_code == 401
+    for header in tokens.values():  # every role may export
+        assert api.post(path, json={"format": "tsv"}, headers=header).status_code == 201
+    reviewer = tokens["reviewer"]
+    unknown = api.post(path, json={"fields": "e_mm"}, headers=reviewer)
+    assert unknown.status_code == 422 and "unknown 'e_mm'" in unknown.json()["detail"]
+    both = api.post(path, json={"every": 2, "rate_hz": 5}, headers=reviewer)
+    assert both.status_code == 422 and "not both" in both.json()["detail"]
+    assert api.post(path, json={"rate_hz": 600}, headers=reviewer).status_code == 422
+    assert api.post(path, json={"format": "xml"}, headers=reviewer).status_code == 422
+    missing = api.post("/api/v1/sessions/999999/export/tickets", json={}, headers=reviewer)
+    assert missing.status_code == 404 and "999999" in missing.json()["detail"]
+    assert api.get(f"/api/v1/sessions/{signal_id}/export/download").status_code == 422
+    forged = api.get(f"/api/v1/sessions/{signal_id}/export/download", params={"ticket": "x" * 43})
+    assert forged.status_code == 404
+
+
+def test_tickets_are_kept_hashed_and_a_ticket_is_never_logged():
+    store = review.ExportTickets(capacity=2)
+    request = review.ExportRequest(7, "csv", review.Selection())
+    first = store.issue(request, "cp_login")
+    assert first not in repr(vars(store))  # only its SHA-256 is kept
+    second, third = store.issue(request, "cp_login"), store.issue(request, "cp_login")
+    with pytest.raises(review.TicketRefused):
+        store.redeem(first, 7)  # the oldest was forgotten beyond the capacity
+    assert store.redeem(second, 7) == (request, "cp_login")
+    assert store.redeem(third, 7)[0] == request
+    record = logging.LogRecord(
+        "uvicorn.access", logging.INFO, __file__, 1, '%s - "%s %s HTTP/1.1" %d',
+        ("127.0.0.1", "GET", f"/api/v1/sessions/7/export/download?ticket={first}", 200), None,
+    )  # fmt: skip
+    RedactTokens().filter(record)
+    assert first not in record.getMessage()
+    assert "ticket=[redacted]" in record.getMessage()
+
+
+@pytest.mark.parametrize(("lifetime_s", "capacity"), [(0.0, 5), (61.0, 5), (30.0, 0)])
+def test_a_ticket_store_refuses_lifetimes_beyond_60_s_or_no_capacity(lifetime_s, capacity):
+    with pytest.raises(InvalidInput, match="must be"):
+        review.ExportTickets(lifetime_s=lifetime_s, capacity=capacity)

@@ -1,6 +1,7 @@
 """The role x endpoint matrix: every endpoint of the OpenAPI schema is in the policy below,
 every role gets exactly what the policy says (403 otherwise, with the roles allowed), nothing
-but health and login answers without a token, and no endpoint that moves the robot, changes a
+but health, login and a one-time download link (its ticket is the credential) answers
+without a token, and no endpoint that moves the robot, changes a
 calibration or touches the control lock is open to the integration or reviewer roles.
 
 Requests carry ids that do not exist (999999) and empty bodies, so an allowed role gets 404 or
@@ -15,6 +16,7 @@ import pytest
 from fastapi.testclient import TestClient
 from support.net import free_port
 
+from control.tentwenty import ALIASES, TEN_TWENTY_NAMES
 from server.app import create_app
 from server.settings import load_settings
 
@@ -72,6 +74,10 @@ POLICY: dict[str, frozenset[str]] = {
     "GET /api/v1/sessions/{session_id}/report": ALL,
     "GET /api/v1/sessions/{session_id}/events": ALL,
     "GET /api/v1/sessions/{session_id}/export/bids": ALL,
+    "POST /api/v1/view/keys": ALL,
+    "POST /api/v1/sessions/{session_id}/export/tickets": ALL,
+    "GET /api/v1/sessions/{session_id}/export/download": PUBLIC,
+    "GET /api/v1/ten-twenty": ALL,
 }
 LOGOUT = "POST /api/v1/auth/logout"
 MOTION = {
@@ -101,6 +107,7 @@ POLICY.update(dict.fromkeys(MOTION, CLINICAL))
 @pytest.fixture(scope="module")
 def console(tmp_path_factory: pytest.TempPathFactory):
     settings = load_settings(
+        robot="twin",
         data_dir=Path(tmp_path_factory.mktemp("console")),
         viser_port=free_port(),
         admin_password=ADMIN_PASSWORD,
@@ -204,3 +211,17 @@ def test_logging_out_revokes_the_token(console):
     assert refused.status_code == 401 and "revoked" in refused.json()["detail"]
     unknown = client.get("/api/v1/auth/me", headers={"Authorization": "Bearer cp_nothing"})
     assert unknown.status_code == 401 and "not known" in unknown.json()["detail"]
+
+
+def test_the_ten_twenty_endpoint_lists_control_tentwenty_s_names_in_its_order(console):
+    client, _ = console  # the matrix test logged every role out
+    admin = client.post(
+        "/api/v1/auth/login", json={"name": "admin", "password": ADMIN_PASSWORD}
+    ).json()["token"]
+    body = client.get("/api/v1/ten-twenty", headers={"Authorization": f"Bearer {admin}"}).json()
+    assert [p["name"] for p in body["positions"]] == list(TEN_TWENTY_NAMES)
+    assert body["aliases"] == dict(ALIASES) and body["default"] == "F3"
+    for position in body["positions"]:
+        assert position["what"] and position["construction"], position
+    f3 = next(p for p in body["positions"] if p["name"] == "F3")
+    assert f3["construction"].startswith("midway between F7 and Fz")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import re
 import threading
 import time
 from collections.abc import Iterator
@@ -34,7 +35,7 @@ from server.db.engine import make_engine, migrate
 from server.db.models import ApiToken
 from server.scene import Scene3D
 from server.security import token_digest
-from server.viewproxy import VIEW_COOKIE, mount_view_proxy
+from server.viewproxy import VIEW_COOKIE, ViewKeys, mount_view_proxy
 
 PASSWORD = "the viewer's long password"
 VISER_PROTOCOL = f"viser-v{viser.__version__}"
@@ -99,6 +100,7 @@ def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
     echo_thread.start()
     echo_port = echo.socket.getsockname()[1]
     app = FastAPI()
+    app.state.engine = engine  # the key route's role check reads it
     mount_view_proxy(app, upstream_port_getter=lambda: scene.port, engine_getter=lambda: engine)
     mount_view_proxy(
         app, upstream_port_getter=lambda: echo_port, engine_getter=lambda: engine, prefix="/echo"
@@ -350,3 +352,110 @@ def test_a_bad_prefix_is_refused_with_the_rule(prefix):
     with pytest.raises(InvalidInput, match="prefix must be"):
         mount_view_proxy(FastAPI(), upstream_port_getter=lambda: 1, engine_getter=lambda: None,
                          prefix=prefix)  # fmt: skip
+
+
+# --------------------------------------------------------------------------- view keys
+
+
+def _key_url(console: Console, token: str, prefix: str = "view") -> str:
+    """A new view key's URL path (``/view/k/<key>/``) for ``token``."""
+    with _client() as client:
+        made = client.post(
+            f"{console.http}/api/v1/{prefix}/keys", headers={"Authorization": f"Bearer {token}"}
+        )
+    assert made.status_code == 201, made.text
+    body = made.json()
+    assert body["expires_in_s"] == 12 * 3600
+    return str(body["url"])
+
+
+def test_a_view_key_needs_a_valid_bearer_token(console):
+    with _client() as client:
+        bare = client.post(f"{console.http}/api/v1/view/keys")
+        forged = client.post(
+            f"{console.http}/api/v1/view/keys", headers={"Authorization": "Bearer cp_forged"}
+        )
+    assert bare.status_code == forged.status_code == 401
+
+
+def test_the_page_under_a_view_key_is_sandboxed_and_starts_viser_s_worker_from_data(console):
+    url = _key_url(console, _token(console))
+    assert re.fullmatch(r"/view/k/[A-Za-z0-9_-]{43}/", url)
+    with _client() as client:
+        page = client.get(console.http + url, headers={"Accept-Encoding": "gzip"})
+        bare = client.get(console.http + url.rstrip("/"))
+        head = client.head(console.http + url)
+    assert page.status_code == 200
+    assert (
+        page.headers["content-security-policy"] == "sandbox allow-scripts; frame-ancestors 'self'"
+    )
+    assert page.headers["referrer-policy"] == "no-referrer"
+    assert page.headers["content-encoding"] == "identity"  # asked so, to add the script
+    start = page.content.index(b"<head>") + len(b"<head>")
+    assert page.content[start:].startswith(b"<script>/* CoilPilot: in this sandboxed")
+    shim_end = page.content.index(b"</script>", start) + len(b"</script>")
+    assert page.content[:start] + page.content[shim_end:] == VISER_PAGE  # nothing else changed
+    assert bare.status_code == 307 and bare.headers["location"] == url
+    assert head.status_code == 200 and head.content == b""
+
+
+def test_an_unknown_key_and_the_key_of_a_revoked_login_open_nothing(console):
+    token = _token(console)
+    url = _key_url(console, token)
+    forged = url.replace(url.split("/")[3], "A" * 43)
+    with _client() as client:
+        assert client.get(console.http + forged).status_code == 401
+        assert client.get(console.http + url).status_code == 200
+        with Session(console.engine) as db:
+            row = db.exec(select(ApiToken).where(ApiToken.token_hash == token_digest(token))).one()
+            row.revoked = True
+            db.add(row)
+            db.commit()
+        refused = client.get(console.http + url)
+    assert refused.status_code == 401 and VISER_PAGE[:100] not in refused.content
+    with pytest.raises(websockets.exceptions.InvalidStatus) as closed:
+        _ws(console, url.rstrip("/"), origin="null")
+    assert closed.value.response.status_code == 403
+
+
+def test_the_websocket_under_a_key_takes_the_sandbox_s_null_origin_but_no_other_site(console):
+    url = _key_url(console, _token(console))
+    for path in (url, url.rstrip("/")):
+        with _ws(console, path, origin="null") as ws:  # no cookie: the key is the credential
+            assert ws.subprotocol == VISER_PROTOCOL
+            assert b"/tcp/coil" in _scene_bytes(ws.recv(timeout=10))
+    with pytest.raises(websockets.exceptions.InvalidStatus) as refused:
+        _ws(console, url, origin="http://evil.example")
+    assert refused.value.response.status_code == 403
+
+
+def test_the_view_key_never_reaches_the_log(console):
+    url = _key_url(console, _token(console))
+    key = url.split("/")[3]
+    with _client() as client:
+        assert client.get(console.http + url).status_code == 200
+    with _ws(console, url, origin="null") as ws:
+        ws.recv(timeout=10)
+    deadline = time.monotonic() + 10.0
+    while not any("/view/k/[redacted]/ HTTP/1.1" in line for line in console.log_lines):
+        assert time.monotonic() < deadline, console.log_lines
+        time.sleep(0.02)
+    assert not any(key in line for line in console.log_lines)
+
+
+def test_view_keys_expire_and_the_oldest_is_forgotten_beyond_capacity():
+    now = [0.0]
+    keys = ViewKeys(lifetime_s=10.0, capacity=2, clock=lambda: now[0])
+    first, second = keys.issue("cp_one"), keys.issue("cp_two")
+    assert keys.token_for(first) == "cp_one" and keys.token_for(second) == "cp_two"
+    third = keys.issue("cp_three")
+    assert keys.token_for(first) is None and keys.token_for(third) == "cp_three"
+    now[0] = 10.0
+    assert keys.token_for(second) is None and keys.token_for(third) is None
+    assert keys.token_for("") is None and keys.token_for("x" * 1000) is None
+
+
+@pytest.mark.parametrize(("lifetime_s", "capacity"), [(0.0, 1), (-1.0, 1), (1.0, 0)])
+def test_view_keys_refuse_a_non_positive_lifetime_or_capacity(lifetime_s, capacity):
+    with pytest.raises(InvalidInput, match="must be"):
+        ViewKeys(lifetime_s=lifetime_s, capacity=capacity)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import io
 import re
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -192,7 +193,11 @@ def test_a_session_from_subject_to_contact_stop_review_and_csv_export(
 
     # target: F3 (the default position)
     _next(page, "target")
-    expect(page.get_by_test_id("position")).to_have_value("F3")
+    expect(page.get_by_test_id("position")).to_have_value("F3")  # the server's default
+    expect(page.get_by_test_id("position").locator("option")).to_have_count(21)
+    expect(page.get_by_test_id("position-what")).to_contain_text(
+        "F3: frontal, left (the usual scalp mark of the left dorsolateral prefrontal cortex)"
+    )
     page.get_by_test_id("make-1020").click()
     expect(page.get_by_test_id("target-current")).to_contain_text("F3 (10-20)")
     # a manual nudge 2 mm anterior, saved as its own target; then back to F3 for the session
@@ -214,7 +219,9 @@ def test_a_session_from_subject_to_contact_stop_review_and_csv_export(
     expect(page.get_by_test_id("plan-preview")).to_be_visible()
     plan_id = page.get_by_test_id("plan-id").inner_text().removeprefix("plan ")
     expect(page.get_by_test_id("plan-duration")).to_have_text(re.compile(r"^\d+\.\d s$"))
-    expect(page.get_by_test_id("plan-clearance")).to_have_text(re.compile(r"^-?\d+\.\d mm"))
+    # phase 2 runs on the keep-out sphere's surface: the words say so, not a bare "0.0 mm"
+    expect(page.get_by_test_id("plan-clearance")).to_have_text("0 mm: on its surface, by design")
+    expect(page.get_by_test_id("plan-phases")).to_contain_text("phase 3 goes in along the line")
     shoot(page, "plan-preview")
     _next(page, "confirm")
     confirm = page.get_by_test_id("confirm")
@@ -268,8 +275,10 @@ def test_a_session_from_subject_to_contact_stop_review_and_csv_export(
     shoot(page, "review-tablet")
     page.set_viewport_size(viewports["desktop"])
 
-    with page.expect_download() as download:
+    with page.expect_download() as download:  # a one-time link: the browser downloads it
         page.get_by_test_id("export-csv").click()
+    assert "/export/download?ticket=" in download.value.url
+    assert download.value.suggested_filename.endswith(".csv")
     saved = Path(download.value.path())
     rows = list(csv.DictReader(io.StringIO(saved.read_text())))
     assert rows, "the CSV has no rows"
@@ -305,3 +314,78 @@ def test_the_banner_says_since_when_the_live_stream_is_down_and_clears_after_a_r
     expect(banner).to_be_hidden(timeout=30_000)
     expect(page.get_by_test_id("health")).to_contain_text("alive")
     shoot(page, "reconnected")
+
+
+BUSY_MS = 8000
+"""How long the test blocks one rendered frame of the 3D view [ms]: far longer than STOP
+needs (a generous deadline, not a timing assertion)."""
+
+_RECORD_STOP_REPLIES = """() => {
+    window.__stopSent = {};
+    const reply = document.querySelector('[data-testid="stop-reply"]');
+    new MutationObserver(() => {
+        const how = /STOP \\((\\w+)\\) sent/.exec(reply.textContent);
+        if (how && !(how[1] in __stopSent)) __stopSent[how[1]] = Date.now();
+    }).observe(reply, { childList: true, subtree: true, characterData: true });
+}"""
+"""Notes in the page when each STOP's answer arrives (the test cannot look while the view is
+blocked: Playwright's own calls into the page wait for every frame)."""
+
+
+def _wait_for_log(console: ConsoleProcess, line: re.Pattern[str], timeout_s: float = 30.0) -> None:
+    """Wait until the console's log has a line matching ``line`` (the deadline is generous)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if line.search(console.log_file.read_text(errors="replace")):
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"no log line like {line.pattern!r}:\n{console.log_tail()}")
+
+
+def test_stop_reaches_the_server_while_the_3d_view_is_blocked_rendering_a_frame(
+    console: ConsoleProcess, open_page: OpenPage, shoot: Shoot, log_in: LogIn
+) -> None:
+    page = open_page(console.url)
+    log_in(page)
+    page.locator('#nav a[data-page="session"]').click()
+    # this Chromium renders WebGL in software: the view starts off and says why
+    expect(page.get_by_test_id("view3d-off")).to_contain_text("renders 3D on the CPU")
+    page.get_by_test_id("view3d-show").click()
+    iframe = page.get_by_test_id("view3d")
+    expect(iframe).to_have_attribute("sandbox", "allow-scripts")
+    expect(iframe).to_have_attribute("src", re.compile(r"^/view/k/[A-Za-z0-9_-]{40,}/$"))
+    handle = iframe.element_handle()
+    assert handle is not None
+    view = handle.content_frame()
+    assert view is not None
+    view.wait_for_selector("canvas", timeout=60_000)  # viser's scene is up
+    _wait_for_log(console, re.compile(r'"WebSocket /view/k/\[redacted\]\S*" \[accepted\]'))
+    # Chromium renders the sandboxed view in a process of its own: an out-of-process iframe
+    cdp = page.context.new_cdp_session(page)
+    targets = cdp.send("Target.getTargets")["targetInfos"]
+    assert any(t["type"] == "iframe" and "/view/k/" in t["url"] for t in targets), targets
+    shoot(page, "view3d")
+
+    iframe.click()  # turning the scene gives the view the focus; the console takes it back
+    stop_box = page.get_by_test_id("stop").bounding_box()
+    assert stop_box is not None
+    page.evaluate(_RECORD_STOP_REPLIES)
+    # one frame of the view takes BUSY_MS to render: its process's main thread is blocked
+    view.evaluate(
+        """(ms) => requestAnimationFrame(() => {
+            window.__busyFrom = Date.now();
+            const end = performance.now() + ms;
+            while (performance.now() < end) {}
+            window.__busyTo = Date.now();
+        })""",
+        BUSY_MS,
+    )
+    page.wait_for_timeout(500)  # the view's next frame has begun (checked below)
+    page.keyboard.press("Space")
+    page.wait_for_timeout(1000)
+    page.mouse.click(stop_box["x"] + stop_box["width"] / 2, stop_box["y"] + stop_box["height"] / 2)
+    expect(page.get_by_test_id("stop-reply")).to_contain_text("STOP (button) sent")
+    sent = page.evaluate("window.__stopSent")
+    busy_from, busy_to = view.evaluate("[window.__busyFrom, window.__busyTo]")
+    # both answers came from the server while the view's frame was still rendering
+    assert busy_from <= sent["Space"] < sent["button"] < busy_to, (busy_from, sent, busy_to)

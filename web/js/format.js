@@ -47,6 +47,13 @@ export function when(iso) {
   return `${d.getFullYear()}-${pad(d.getMonth() + 1)}-${pad(d.getDate())} ${clock(d)}`;
 }
 
+/** An ISO timestamp in a table cell: the time when it is today, else the date. */
+export function shortWhen(iso) {
+  if (!iso) return NONE;
+  const full = when(iso);
+  return full.startsWith(when(new Date().toISOString()).slice(0, 10)) ? full.slice(11) : full.slice(0, 10);
+}
+
 /** Metres to millimetres (null stays null): for plots. */
 export function toMm(metres) {
   return finite(metres) ? metres * 1e3 : null;

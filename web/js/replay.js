@@ -125,7 +125,9 @@ export function replay(sessionId, tFirst, tLast, onTime) {
     try {
       const reply = await api.get(`/sessions/${sessionId}/telemetry`, {
         format: "json", fields: FIELDS, rate_hz: TRAIL_RATE_HZ,
-        t_from: Math.max(tFirst, t - TRAIL_S).toFixed(4), t_to: Math.max(t, tFirst + 0.001).toFixed(4),
+        // rounded outward: a bound rounded to the nearest 0.1 ms could leave out the first row
+        t_from: (Math.floor(Math.max(tFirst, t - TRAIL_S) * 1e4) / 1e4).toFixed(4),
+        t_to: (Math.ceil(Math.max(t, tFirst + 0.001) * 1e4) / 1e4).toFixed(4),
       });
       render(t, rowsAsObjects(reply));
     } catch (error) {

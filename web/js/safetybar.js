@@ -82,10 +82,12 @@ export function mountSafetyBar(element, control, live) {
     const fc = telemetry ? telemetry.force_meas_n : null;
     const share = fc === null || fc === undefined ? 0 : Math.min(1, fc / FORCE_ABORT_N);
     const level = share < 0.5 ? "ok" : share < 0.8 ? "warn" : "bad";
+    const measured = fc !== null && fc !== undefined;
     fill(force,
-      h("span", { class: "label" }, `Force budget: F_c of the ${FORCE_ABORT_N} N abort`),
+      h("span", { class: "label" }, `Contact force of the ${FORCE_ABORT_N} N abort`),
       h("div", { class: "bar" }, h("div", { class: `used ${level}`, style: `width: ${(share * 100).toFixed(1)}%` })),
-      h("span", { class: "value" }, `${num(fc, "N")} of ${FORCE_ABORT_N} N (${(share * 100).toFixed(0)} %)`));
+      h("span", { class: "value" }, measured ? `F_c ${num(fc, "N")} (${(share * 100).toFixed(0)} %)`
+        : "F_c: none (not in contact)"));
     const stopReply = control.stopReply;
     fill(reply, stopReply ? h("span", { class: stopReply.ok ? "" : "failed" }, stopReply.text) : null,
       control.error ? h("span", { class: "failed" }, control.error) : null);

@@ -1,11 +1,12 @@
 // One recorded session: the overview plots (min/max bands of the whole session, first, so a
 // long session opens at once), the events on the timeline, details of a dragged range on
 // demand, the replay, the report's figures (computed last: seconds for a long session), and
-// the exports (CSV, JSON, BIDS zip).
+// the exports (CSV, JSON, BIDS zip) through one-time download links. When the overview is
+// drawn the page sets data-drawn on it and the performance mark "coilpilot:overview-drawn".
 
 import * as api from "../api.js";
 import { fill, h, table } from "../dom.js";
-import { mm, num, sec, toDeg, toMm, when } from "../format.js";
+import { clock, mm, num, sec, toDeg, toMm, when } from "../format.js";
 import { timePlot } from "../plot.js";
 import { replay } from "../replay.js";
 import { badge, errorView, newest, note, run, slot } from "../ui.js";
@@ -34,11 +35,19 @@ function markLabel(entry) {
   return null;
 }
 
+/** A payload value in few characters: floats to 4 significant digits, rounding noise as 0. */
+function short(value) {
+  if (typeof value === "number" && !Number.isInteger(value)) {
+    return Math.abs(value) < 1e-9 ? "0" : String(Number(value.toPrecision(4)));
+  }
+  return typeof value === "object" ? JSON.stringify(value) : String(value);
+}
+
 /** An event's payload in one short line. */
 function what(entry) {
   const p = entry.payload || {};
   if (p.message) return p.message;
-  const text = Object.entries(p).map(([k, v]) => `${k}=${typeof v === "object" ? JSON.stringify(v) : v}`).join(", ");
+  const text = Object.entries(p).map(([k, v]) => `${k}=${short(v)}`).join(", ");
   return text.length > 140 ? `${text.slice(0, 140)}…` : text;
 }
 
@@ -62,27 +71,19 @@ function report(r) {
     (r.notes || []).length ? h("ul", { class: "notes" }, r.notes.map((n) => h("li", {}, n))) : null);
 }
 
-async function download(where, path, params, filename, label) {
+/**
+ * An export through a one-time download link (POST .../export/tickets, valid 60 s, used
+ * once): the browser downloads it like any file, this page never holds it.
+ */
+async function download(where, id, body, label, button) {
   await run(where, `Export ${label}`, async () => {
-    const response = await api.request("GET", path, { params, raw: true });
-    const reader = response.body.getReader();
-    const parts = [];
-    let bytes = 0;
-    for (;;) {
-      const { done, value } = await reader.read();
-      if (done) break;
-      parts.push(value);
-      bytes += value.length;
-      where.textContent = `${label}: ${(bytes / 1e6).toFixed(1)} MB received…`;
-    }
-    const blob = new Blob(parts, { type: response.headers.get("content-type") || "application/octet-stream" });
-    const link = h("a", { href: URL.createObjectURL(blob), download: filename });
-    document.body.append(link);
-    link.click();
-    link.remove();
-    setTimeout(() => URL.revokeObjectURL(link.href), 60000);
-    where.textContent = `${label}: ${filename}, ${(bytes / 1e6).toFixed(2)} MB saved.`;
-  });
+    const link = await api.post(`/sessions/${id}/export/tickets`, body);
+    const a = h("a", { href: link.url, download: link.filename, hidden: true });
+    document.body.append(a);
+    a.click();
+    a.remove();
+    fill(where, h("p", { class: "hint" }, `${label}: ${link.filename} is downloading; the browser shows its progress.`));
+  }, button);
 }
 
 export function mountReviewSession(view, _ctx, id) {
@@ -99,13 +100,12 @@ export function mountReviewSession(view, _ctx, id) {
   let marks = [];
   let cursor = null;
 
+  const exportButton = (format, label, text) => h("button", { type: "button", "data-testid": `export-${format}`,
+    onclick: (event) => download(exportSlot, id, { format }, label, event.currentTarget) }, text);
   const exports = h("div", { class: "row", "data-testid": "exports" },
-    h("button", { type: "button", "data-testid": "export-csv",
-      onclick: () => download(exportSlot, `/sessions/${id}/telemetry`, { format: "csv" }, `session-${id}.csv`, "CSV") }, "Export CSV"),
-    h("button", { type: "button", "data-testid": "export-json",
-      onclick: () => download(exportSlot, `/sessions/${id}/telemetry`, { format: "json" }, `session-${id}.json`, "JSON") }, "Export JSON"),
-    h("button", { type: "button", "data-testid": "export-bids",
-      onclick: () => download(exportSlot, `/sessions/${id}/export/bids`, {}, `session-${id}-bids.zip`, "BIDS zip") }, "Export BIDS (zip)"));
+    exportButton("csv", "CSV", "Export CSV"), exportButton("json", "JSON", "Export JSON"),
+    exportButton("bids", "BIDS zip", "Export BIDS (zip)"),
+    h("span", { class: "hint" }, "Every row at 500 Hz (a 30-minute session is about 420 MB of CSV); BIDS at 50 Hz."));
 
   fill(view,
     h("div", { class: "page-head" }, h("h1", {}, `Review: session ${id}`), h("a", { href: "#/review" }, "← all sessions")),
@@ -168,6 +168,11 @@ export function mountReviewSession(view, _ctx, id) {
         })),
       }));
     }
+    // drawn: uPlot paints before the next frame; the marker is what bench/review.py times
+    requestAnimationFrame(() => {
+      performance.mark("coilpilot:overview-drawn");
+      plots.dataset.drawn = "true";
+    });
     const tFirst = overview.t_first_s[0];
     const tLast = overview.t_last_s[overview.t_last_s.length - 1];
     const player = replay(id, tFirst, tLast, (t) => { cursor = t; redraw(); });
@@ -187,8 +192,9 @@ export function mountReviewSession(view, _ctx, id) {
       .filter((m) => m.t !== null && m.label !== null && m.label !== undefined)
       .map((m) => ({ ...m, color: m.label === "safety" || m.label === "STOP" ? "#c92a2a" : "rgba(90,90,90,0.7)" }));
     redraw();
-    fill(eventsBox, table(["Time", "t", "Kind", "What", ""], entries.map((e) => [
-      when(e.t_utc), sec(timeOf(e), 2), e.kind, what(e),
+    fill(eventsBox, table(["Clock", "t", "Kind", "What", ""], entries.map((e) => [
+      h("span", { class: "nowrap", title: when(e.t_utc) }, clock(new Date(e.t_utc))),
+      h("span", { class: "nowrap" }, sec(timeOf(e), 2)), e.kind, what(e),
       loaded && timeOf(e) !== null
         ? h("button", { type: "button", class: "quiet", onclick: () => loaded.player.seek(timeOf(e)) }, "Show") : ""]),
     { class: "compact" }));

@@ -45,24 +45,36 @@ function previewCurrent(s, control) {
 /** A clearance within this of zero [m] is on the sphere's surface (half the 0.1 mm shown). */
 const SURFACE_M = 5e-5;
 
-/** The clearance in words: "12.3 mm", "0.0 mm (touches the sphere)", "-2.0 mm (inside)". */
+/**
+ * The plan's clearance in words. `clearance_m` is the closest the path comes to the keep-out
+ * sphere in phases 1 and 2 (control/worker.py plan_preview); phase 2 moves on the sphere's
+ * surface by construction (control/trajectory.py), so for an approach it is 0 mm: the words
+ * say that, and that phase 3 then goes inside, to the scalp.
+ */
 function clearanceText(clearance) {
-  if (clearance === null) return mm(null);
-  if (Math.abs(clearance) < SURFACE_M) return `${mm(0)} (reaches the sphere)`;
-  return clearance < 0 ? `${mm(clearance)} (inside)` : mm(clearance);
+  if (clearance === null) return "none: this plan starts in contact (phase 4 only)";
+  if (Math.abs(clearance) < SURFACE_M) return "0 mm: on its surface, by design";
+  return clearance < 0 ? `${mm(-clearance)} INSIDE it before phase 3` : `${mm(clearance)} outside it`;
 }
 
 function previewView(preview) {
   const clearance = preview.clearance_m;
   const inside = clearance !== null && clearance <= -SURFACE_M;
+  const radius = mm(preview.sphere_radius, 0);
   return h("div", { class: "result", "data-testid": "plan-preview" },
     h("div", { class: "figures" },
       h("div", {}, h("span", { class: "label" }, "Plan"), h("strong", { "data-testid": "plan-id" }, `plan ${preview.plan_id}`)),
       h("div", {}, h("span", { class: "label" }, "Duration"), h("strong", { "data-testid": "plan-duration" }, sec(preview.duration_s, 1))),
-      h("div", {}, h("span", { class: "label" }, "Clearance from the keep-out sphere"),
+      h("div", { class: "wide" }, h("span", { class: "label" }, "Closest to the keep-out sphere, phases 1–2"),
         h("strong", { "data-testid": "plan-clearance", class: inside ? "bad-text" : "" }, clearanceText(clearance)))),
-    inside ? note("The path enters the keep-out sphere before the final approach.", "bad") : null,
-    h("p", {}, `From ${point(preview.start)} to the target ${point(preview.target)} (robot base); keep-out sphere radius ${mm(preview.sphere_radius, 0)}. `
+    inside ? note("The path enters the keep-out sphere before the final approach: do not confirm; plan again.", "bad") : null,
+    h("p", { "data-testid": "plan-phases" }, clearance === null
+      ? "Phase 4 only: back off a few millimetres, zero the force sensor, return to the head."
+      : `The keep-out sphere (radius ${radius}) encloses the head with a margin. Phase 1 brings the coil `
+        + "straight to its surface (at most 50 mm/s within 50 mm of it), phase 2 moves along the surface "
+        + "to above the target, phase 3 goes in along the line to the sphere's centre through the target "
+        + "at the final speed (at most 10 mm/s) until the coil touches the scalp, phase 4 zeroes the force sensor."),
+    h("p", {}, `From ${point(preview.start)} to the target ${point(preview.target)} (robot base). `
       + "The 4-phase path is drawn in the 3D view."));
 }
 
@@ -134,7 +146,7 @@ export const confirmStep = {
         h("ul", { class: "checklist" },
           ["subject", "calibration", "registration", "target"].map((key) =>
             h("li", {}, doneMark(Boolean(s[key])), ` ${key}`)),
-          h("li", {}, doneMark(current), current ? ` plan ${s.preview.plan_id}, ${sec(s.preview.duration_s)}, clearance ${clearanceText(s.preview.clearance_m)}`
+          h("li", {}, doneMark(current), current ? ` plan ${s.preview.plan_id}, ${sec(s.preview.duration_s)}, keep-out sphere: ${clearanceText(s.preview.clearance_m)}`
             : ` plan: ${s.preview ? `the preview is no longer current (worker state ${worker ? worker.state : "unknown"}): plan again` : "none yet"}`)),
         control.holding ? null : note("Take control first: only the lock holder can start motion.", "warn"),
         current ? h("p", {}, badge("The robot moves when you confirm", "warn"),

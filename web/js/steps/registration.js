@@ -3,7 +3,7 @@
 
 import * as api from "../api.js";
 import { field, fill, h, table } from "../dom.js";
-import { mm, point, when } from "../format.js";
+import { mm, point, shortWhen, when } from "../format.js";
 import { action, badge, newest, note, run, slot } from "../ui.js";
 
 const REQUIRED = ["nasion", "lpa", "rpa", "forehead"];
@@ -104,7 +104,7 @@ export const registrationStep = {
       const chosen = wf.state.registration;
       fill(previous, all.length === 0 ? h("p", {}, "None for this subject yet.") : table(
         ["Id", "Made", "FRE", "TRE at F3", ""],
-        all.slice(0, 8).map((r) => [String(r.id), when(r.created_at), mm(r.fre_m, 2), mm(r.predicted_tre_m, 2),
+        all.slice(0, 8).map((r) => [String(r.id), h("span", { class: "nowrap", title: when(r.created_at) }, shortWhen(r.created_at)), mm(r.fre_m, 2), mm(r.predicted_tre_m, 2),
           h("button", { type: "button", class: chosen && chosen.id === r.id ? "primary" : "",
             onclick: () => { wf.set({ registration: r }); fill(result, registrationView(r)); listPrevious(); } },
           chosen && chosen.id === r.id ? "Chosen" : "Use")]), { class: "compact" }));

@@ -3,7 +3,7 @@
 
 import * as api from "../api.js";
 import { field, fill, h, table } from "../dom.js";
-import { num, when } from "../format.js";
+import { num, shortWhen, when } from "../format.js";
 import { action, newest, run, slot } from "../ui.js";
 
 /** The tape measures Beam F3 uses: API name, label. */
@@ -39,7 +39,7 @@ export const subjectStep = {
       if (!subjects) return;
       fill(list, subjects.length === 0 ? h("p", {}, "No subjects yet.") : table(
         ["Code", "Tape measures", "Created", ""],
-        subjects.map((s) => [s.code, measuresText(s.head_measurements), when(s.created_at),
+        subjects.map((s) => [s.code, measuresText(s.head_measurements), h("span", { class: "nowrap", title: when(s.created_at) }, shortWhen(s.created_at)),
           h("button", { type: "button", class: chosen && chosen.id === s.id ? "primary" : "",
             onclick: () => wf.set({ subject: s }) }, chosen && chosen.id === s.id ? "Chosen" : "Use")])));
     }

@@ -3,16 +3,24 @@
 
 import * as api from "../api.js";
 import { field, fill, h, table } from "../dom.js";
-import { mm, point, when } from "../format.js";
+import { mm, point, shortWhen, when } from "../format.js";
 import { action, badge, newest, note, Refusal, run, slot } from "../ui.js";
 import { MEASURES, measuresText } from "./subject.js";
 
-/** control.tentwenty.TEN_TWENTY_NAMES (the server does not list them). */
-const POSITIONS = ["Fpz", "Fz", "Cz", "Pz", "Oz", "T7", "C3", "C4", "T8", "Fp1", "F7", "P7", "O1",
-  "Fp2", "F8", "P8", "O2", "F3", "F4", "P3", "P4"];
+/** The server's 10-20 names (GET /api/v1/ten-twenty), fetched once per page load. */
+let tenTwentyNames = null;
+function tenTwenty() {
+  if (!tenTwentyNames) tenTwentyNames = api.get("/ten-twenty").catch((error) => { tenTwentyNames = null; throw error; });
+  return tenTwentyNames;
+}
 const STEP_MM = 1;
 /** Arrow key -> (head axis index, sign): x anterior, y toward the left ear (CTF axes). */
 const ARROWS = { ArrowUp: [0, 1], ArrowDown: [0, -1], ArrowLeft: [1, 1], ArrowRight: [1, -1] };
+
+/** When a target was made, short (the full stamp on hover). */
+function made(iso) {
+  return h("span", { class: "nowrap", title: when(iso) }, shortWhen(iso));
+}
 
 function targetLine(t) {
   return `Target ${t.id}: ${t.label} (${t.method})`;
@@ -59,7 +67,7 @@ export const targetStep = {
       const chosen = wf.state.target;
       fill(list, all.length === 0 ? h("p", {}, "No targets on this registration yet.") : table(
         ["Id", "Label", "Method", "Made", "TRE", ""],
-        all.slice(0, 12).map((t) => [String(t.id), t.label, t.method, when(t.created_at), mm(t.predicted_tre_m, 2),
+        all.slice(0, 12).map((t) => [String(t.id), t.label, t.method, made(t.created_at), mm(t.predicted_tre_m, 2),
           t.confirmed
             ? h("button", { type: "button", class: chosen && chosen.id === t.id ? "primary" : "",
               onclick: () => { wf.set({ target: t }); offset = [0, 0]; showCurrent(); refresh(); } },
@@ -68,10 +76,24 @@ export const targetStep = {
         { class: "compact" }));
     }
 
-    // ---- 10-20 and Beam F3
-    const position = h("select", { "data-testid": "position" },
-      POSITIONS.map((name) => h("option", { value: name, selected: name === "F3" }, name)));
-    const tenTwenty = action("Compute 10-20 target", makeSlot,
+    // ---- 10-20 (the names and what each is come from the server) and Beam F3
+    const position = h("select", { "data-testid": "position", disabled: true }, h("option", {}, "loading…"));
+    const positionWhat = h("p", { class: "hint", "data-testid": "position-what" });
+    let described = {};
+    const describe = () => {
+      const p = described[position.value];
+      fill(positionWhat, p ? `${p.name}: ${p.what}. On the fitted head: ${p.construction}.` : "");
+    };
+    position.addEventListener("change", describe);
+    const tenTwentySlot = slot();
+    run(tenTwentySlot, "List the 10-20 positions", tenTwenty).then((list) => {
+      if (!list) return;
+      described = Object.fromEntries(list.positions.map((p) => [p.name, p]));
+      fill(position, list.positions.map((p) => h("option", { value: p.name, selected: p.name === list.default }, p.name)));
+      position.disabled = false;
+      describe();
+    });
+    const tenTwentyButton = action("Compute 10-20 target", makeSlot,
       () => make({ method: "10-20", position: position.value }), { class: "primary", "data-testid": "make-1020" });
     const taped = MEASURES.every(([key]) => key in (subject.head_measurements || {}));
     const beam = action("Beam F3", makeSlot, () => make({ method: "beam-f3", tape_measures: true }),
@@ -122,7 +144,8 @@ export const targetStep = {
       h("div", { class: "two" },
         h("section", {},
           h("h3", {}, "Make a target"),
-          h("div", { class: "row" }, field("10-20 position", position), tenTwenty),
+          h("div", { class: "row" }, field("10-20 position", position), tenTwentyButton),
+          positionWhat, tenTwentySlot,
           h("div", { class: "row" }, beam,
             h("span", { class: "hint" }, taped ? `from the tape measures: ${measuresText(subject.head_measurements)}`
               : "the subject has not all three tape measures: measured on the fitted head")),
