@@ -51,6 +51,7 @@ from server.db.events import append_event
 from server.db.models import TreatmentSession
 from server.live import LiveBroadcaster
 from server.recorder import Recorder
+from server.review import ExportTickets
 from server.scene import Scene3D
 from server.settings import Settings
 from server.treatments import Conflict, NotFound, TreatmentRunner
@@ -258,6 +259,7 @@ def create_app(settings: Settings) -> FastAPI:
     ):
         app.include_router(router)
     include_auth_routes(app)
+    app.state.export_tickets = ExportTickets()
 
     @app.exception_handler(CoilPilotError)
     async def _coilpilot_error(request: Request, exc: CoilPilotError) -> JSONResponse:

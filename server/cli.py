@@ -190,6 +190,17 @@ def _parser() -> argparse.ArgumentParser:
         "--rest-rps", type=float, default=0.0, help="REST GETs per second alongside (0: none)"
     )
     stream_bench.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    review_bench = target.add_parser(
+        "review",
+        help="how fast a long recorded session opens in the browser's review page",
+        description="Build a synthetic recorded session of --minutes in a temporary database, "
+        "start the real console on it and open its review page in Debian's chromium --opens "
+        "times: time to the overview plots drawn, and the overview and report requests "
+        "(bench/review.py).",
+    )
+    review_bench.add_argument("--minutes", type=float, default=30.0, help="session length")
+    review_bench.add_argument("--opens", type=int, default=5, help="times the page is opened")
+    review_bench.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     faults_bench = target.add_parser(
         "faults",
         help="the fault-injection suite: DIR/faults.json and DIR/faults.md",
@@ -278,6 +289,12 @@ def _bench(args: argparse.Namespace) -> int:
         except CoilPilotError as exc:
             return _fail("bench rtde", exc)
         emit(figures_rtde, args.out)
+        return 0
+    if args.bench == "review":
+        from bench import review  # noqa: PLC0415 (Playwright only when asked)
+
+        argv = ["--minutes", str(args.minutes), "--opens", str(args.opens)]
+        review.main([*argv, *(["--out", str(args.out)] if args.out else [])])
         return 0
     if args.bench == "faults":
         from bench import faults  # noqa: PLC0415

@@ -66,6 +66,9 @@ class Scene3D:
         self.server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
         self._refuse_sharing()
         self.server.gui.configure_theme(show_share_button=False)
+        # The control panel covers half of the console's small view and shows viser's
+        # websocket URL, the view key in it: minimized (the operator can still open it).
+        self.server.gui.main_panel.minimize()
         scene = self.server.scene
         scene.set_up_direction("+z")
         scene.add_grid("/floor", width=1.5, height=1.5, cell_size=0.1)

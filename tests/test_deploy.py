@@ -440,6 +440,12 @@ def test_the_proxy_log_redacts_tokens_and_view_keys(caddy_config):
         "/view/k/KEYSECRET/assets/a.js": "/view/k/REDACTED/assets/a.js",
         "/view/k/KEYSECRET?token=cp_SECRET123": "/view/k/REDACTED?token=REDACTED",
         "/api/v1/health": "/api/v1/health",
+        "/api/v1/sessions/3/export/download?ticket=TICKETSECRET": (
+            "/api/v1/sessions/3/export/download?ticket=REDACTED"
+        ),
+        "/view/k/KEYSECRET/?websocket=ws://h/view/k/KEYSECRET&x=1": (
+            "/view/k/REDACTED/?websocket=ws://h/view/k/REDACTED&x=1"
+        ),
     }
     for raw, logged in samples.items():
         assert pattern.sub(replacement, raw) == logged

@@ -658,8 +658,8 @@ class URRobot:
         re-apply damping, gain scaling and the watchdog (blocking).
 
         Returns:
-            False if an interface could not reconnect (the link stays down) or the robot is
-            closed.
+            False if an interface could not reconnect or the link broke again while the
+            settings were applied (the link stays down: try again), or the robot is closed.
 
         Raises:
             RobotUnavailable: a setting was refused after reconnecting (the script is
@@ -692,8 +692,17 @@ class URRobot:
             if not self._check(call, self._invoke(call, control.reuploadScript)):
                 return False
             self._await_program()
-        self._apply_settings(control, "reconnect")
+        try:
+            self._apply_settings(control, "reconnect")
+        except RobotUnavailable:
+            if self._link_down():  # the link broke again meanwhile: still down
+                return False
+            raise
         return True
+
+    def _link_down(self) -> bool:
+        """Whether a binding call has marked the link down since it was last restored."""
+        return self._link_error is not None
 
     def _program_playing(self, receive: ReceiveInterface) -> bool:
         """Whether RTDE reports the runtime state PLAYING (False when it cannot be read)."""

@@ -24,10 +24,10 @@ from __future__ import annotations
 import itertools
 import logging
 import math
-from typing import Annotated, Any, Literal
+from typing import Any, Literal
 
 import numpy as np
-from fastapi import APIRouter, Depends, Query, Request, status
+from fastapi import APIRouter, Request, status
 from pydantic import BaseModel, Field, field_validator
 from sqlmodel import Session, col, select
 
@@ -37,7 +37,8 @@ from control.landmarks import Landmarks
 from control.link import WorkerLink
 from control.registration import predicted_tre
 from control.tentwenty import ALIASES, TEN_TWENTY_NAMES
-from server.auth import CurrentPrincipal, Principal, require
+from server.api.params import Operator, RowId, RowIdField, RowIdQuery, Writer
+from server.auth import CurrentPrincipal
 from server.db.events import append_event
 from server.db.models import (
     Calibration,
@@ -53,8 +54,6 @@ from server.installation import Installation
 from server.treatments import Conflict, NotFound, head_model_of
 
 router = APIRouter(prefix="/api/v1", tags=["navigation"])
-Operator = Annotated[Principal, Depends(require([Role.ADMIN, Role.OPERATOR]))]
-Writer = Annotated[Principal, Depends(require([Role.ADMIN, Role.OPERATOR, Role.INTEGRATION]))]
 
 POINT_LIMIT_M = 5.0
 """Coordinates in the head-marker frame beyond this [m] cannot be a head: refused."""
@@ -78,7 +77,7 @@ def _point(value: list[float], name: str) -> list[float]:
 class NewRegistration(BaseModel):
     """Digitized landmarks of a subject in the head-marker frame [m]."""
 
-    subject_id: int = Field(ge=1)
+    subject_id: RowIdField
     landmarks: dict[str, list[float]] = Field(
         examples=[
             {
@@ -270,7 +269,7 @@ def digitize(body: DigitizeRequest, request: Request, user: Operator) -> dict[st
 def list_registrations(
     request: Request,
     user: CurrentPrincipal,
-    subject_id: Annotated[int | None, Query(ge=1)] = None,
+    subject_id: RowIdQuery = None,
 ) -> list[dict[str, Any]]:
     """Registrations, newest first."""
     with Session(request.app.state.engine) as db:
@@ -282,7 +281,7 @@ def list_registrations(
 
 @router.get("/registrations/{registration_id}")
 def get_registration(
-    registration_id: int, request: Request, user: CurrentPrincipal
+    registration_id: RowId, request: Request, user: CurrentPrincipal
 ) -> dict[str, Any]:
     """One registration, or 404."""
     with Session(request.app.state.engine) as db:
@@ -295,7 +294,7 @@ def get_registration(
 class NewTarget(BaseModel):
     """A target on a registration: ``method`` says which fields are used."""
 
-    registration_id: int = Field(ge=1)
+    registration_id: RowIdField
     method: Literal["10-20", "beam-f3", "manual"] = Field(examples=["10-20"])
     position: str | None = Field(
         default=None, description="10-20 position name (method 10-20)", examples=["F3"]
@@ -496,7 +495,7 @@ def create_target(body: NewTarget, request: Request, user: Writer) -> dict[str, 
 
 
 @router.post("/targets/{target_id}/confirm")
-def confirm_target(target_id: int, request: Request, user: Operator) -> dict[str, Any]:
+def confirm_target(target_id: RowId, request: Request, user: Operator) -> dict[str, Any]:
     """An operator confirms a target (needed before a session may use it)."""
     with Session(request.app.state.engine) as db:
         row = db.get(Target, target_id)
@@ -520,8 +519,8 @@ def confirm_target(target_id: int, request: Request, user: Operator) -> dict[str
 def list_targets(
     request: Request,
     user: CurrentPrincipal,
-    subject_id: Annotated[int | None, Query(ge=1)] = None,
-    registration_id: Annotated[int | None, Query(ge=1)] = None,
+    subject_id: RowIdQuery = None,
+    registration_id: RowIdQuery = None,
 ) -> list[dict[str, Any]]:
     """Targets, newest first."""
     with Session(request.app.state.engine) as db:
@@ -534,7 +533,7 @@ def list_targets(
 
 
 @router.get("/targets/{target_id}")
-def get_target(target_id: int, request: Request, user: CurrentPrincipal) -> dict[str, Any]:
+def get_target(target_id: RowId, request: Request, user: CurrentPrincipal) -> dict[str, Any]:
     """One target, or 404."""
     with Session(request.app.state.engine) as db:
         row = db.get(Target, target_id)

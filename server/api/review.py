@@ -22,16 +22,16 @@ import contextlib
 from collections.abc import Iterator
 from typing import Annotated, Any, cast
 
-from fastapi import APIRouter, Depends, HTTPException, Query, Request, status
+from fastapi import APIRouter, HTTPException, Query, Request, status
 from fastapi.responses import Response, StreamingResponse
 from pydantic import BaseModel, Field
 from sqlalchemy import Engine
 from sqlmodel import Session
 
 from control.errors import InvalidInput
-from server.auth import Principal, principal_for, require
+from server.api.params import Reader, RowId
+from server.auth import principal_for
 from server.bids import bids_archive
-from server.db.models import Role
 from server.live import json_safe
 from server.review import (
     MAX_POINTS,
@@ -54,7 +54,6 @@ from server.review import (
 )
 
 router = APIRouter(prefix="/api/v1/sessions", tags=["review"])
-Reader = Annotated[Principal, Depends(require(Role))]
 
 _NOT_FOUND = {
     "description": "No treatment session with this id.",
@@ -113,6 +112,13 @@ def _http_errors() -> Iterator[None]:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
 
 
+MAX_TIME_S = 1e9
+"""Window bounds [s] of a telemetry selection: ±31 years of robot time (anything beyond is a
+mistake, refused rather than silently read as "all")."""
+MAX_EVERY = 1_000_000_000
+"""The largest decimation step of a selection."""
+
+
 @router.get(
     "/{session_id}/telemetry",
     responses={
@@ -128,7 +134,7 @@ def _http_errors() -> Iterator[None]:
     },
 )
 def get_telemetry(
-    session_id: int,
+    session_id: RowId,
     request: Request,
     user: Reader,
     output: Annotated[
@@ -136,14 +142,27 @@ def get_telemetry(
     ] = "csv",
     t_from: Annotated[
         float | None,
-        Query(allow_inf_nan=False, description="first t_s to include [s]", examples=[100.0]),
+        Query(
+            ge=-MAX_TIME_S,
+            le=MAX_TIME_S,
+            allow_inf_nan=False,
+            description="first t_s to include [s]",
+            examples=[100.0],
+        ),
     ] = None,
     t_to: Annotated[
         float | None,
-        Query(allow_inf_nan=False, description="last t_s to include [s]", examples=[160.0]),
+        Query(
+            ge=-MAX_TIME_S,
+            le=MAX_TIME_S,
+            allow_inf_nan=False,
+            description="last t_s to include [s]",
+            examples=[160.0],
+        ),
     ] = None,
     every: Annotated[
-        int | None, Query(ge=1, description="keep every N-th row of the range", examples=[10])
+        int | None,
+        Query(ge=1, le=MAX_EVERY, description="keep every N-th row of the range", examples=[10]),
     ] = None,
     rate_hz: Annotated[
         float | None,
@@ -216,7 +235,7 @@ def _rows_response(
     },
 )
 def get_overview(
-    session_id: int,
+    session_id: RowId,
     request: Request,
     user: Reader,
     points: Annotated[
@@ -238,7 +257,7 @@ def get_overview(
         404: _NOT_FOUND,
     },
 )
-def get_report(session_id: int, request: Request, user: Reader) -> dict[str, Any]:
+def get_report(session_id: RowId, request: Request, user: Reader) -> dict[str, Any]:
     """The session's summary figures (None where not computable, the reason in ``notes``)."""
     with _http_errors():
         result: dict[str, Any] = json_safe(session_report(request.app.state.engine, session_id))
@@ -268,7 +287,7 @@ def get_report(session_id: int, request: Request, user: Reader) -> dict[str, Any
         404: _NOT_FOUND,
     },
 )
-def get_events(session_id: int, request: Request, user: Reader) -> list[dict[str, Any]]:
+def get_events(session_id: RowId, request: Request, user: Reader) -> list[dict[str, Any]]:
     """The session's event-log entries in chain order."""
     with Session(request.app.state.engine) as db, _http_errors():
         return session_events(db, session_id)
@@ -283,7 +302,7 @@ def get_events(session_id: int, request: Request, user: Reader) -> list[dict[str
     },
 )
 def get_bids(
-    session_id: int,
+    session_id: RowId,
     request: Request,
     user: Reader,
     rate_hz: Annotated[
@@ -316,20 +335,20 @@ class NewTicket(BaseModel):
     ``format: bids`` with ``rate_hz``)."""
 
     format: ExportKind = "csv"
-    t_from: float | None = Field(default=None, allow_inf_nan=False, description="[s]")
-    t_to: float | None = Field(default=None, allow_inf_nan=False, description="[s]")
-    every: int | None = Field(default=None, ge=1)
+    t_from: float | None = Field(
+        default=None, ge=-MAX_TIME_S, le=MAX_TIME_S, allow_inf_nan=False, description="[s]"
+    )
+    t_to: float | None = Field(
+        default=None, ge=-MAX_TIME_S, le=MAX_TIME_S, allow_inf_nan=False, description="[s]"
+    )
+    every: int | None = Field(default=None, ge=1, le=MAX_EVERY)
     rate_hz: float | None = Field(default=None, gt=0, le=MAX_RATE_HZ, allow_inf_nan=False)
     fields: str | None = Field(default=None, description="comma-separated, as for /telemetry")
 
 
 def _tickets(request: Request) -> ExportTickets:
-    """The app's ticket store (made on first use; setdefault is atomic)."""
-    state = request.app.state
-    store = getattr(state, "export_tickets", None)
-    if store is None:
-        store = state._state.setdefault("export_tickets", ExportTickets())
-    return cast(ExportTickets, store)
+    """The app's ticket store (``app.state.export_tickets``, made by server.app)."""
+    return cast(ExportTickets, request.app.state.export_tickets)
 
 
 @router.post(
@@ -351,7 +370,9 @@ def _tickets(request: Request) -> ExportTickets:
         422: _BAD_PARAMETER,
     },
 )
-def post_ticket(session_id: int, body: NewTicket, request: Request, user: Reader) -> dict[str, Any]:
+def post_ticket(
+    session_id: RowId, body: NewTicket, request: Request, user: Reader
+) -> dict[str, Any]:
     """A one-time download link for an export of this session: valid 60 s, used once, only
     while the login that made it is valid. The parameters are checked now."""
     engine = request.app.state.engine
@@ -391,18 +412,26 @@ def _bearer_token(request: Request) -> str:
             "description": "The export as a download (Content-Disposition: attachment).",
             "content": {"text/csv": {}, "application/json": {}, "application/zip": {}},
         },
-        401: {"description": "The login that made the link is no longer valid."},
+        401: {"description": "No ticket, or the login that made the link is no longer valid."},
         404: {"description": "The link was used, expired, never made, or is for another "
               "session."},
     },
 )  # fmt: skip
 def get_download(
-    session_id: int,
+    session_id: RowId,
     request: Request,
-    ticket: Annotated[str, Query(description="the one-time ticket of a download link")],
+    ticket: Annotated[
+        str, Query(max_length=200, description="the one-time ticket of a download link")
+    ] = "",
 ) -> Response:
     """Stream the export a ticket was made for, once. No bearer token: the ticket is the
     credential (never logged: the server's log shows ``ticket=[redacted]``)."""
+    if not ticket:
+        raise HTTPException(
+            status.HTTP_401_UNAUTHORIZED,
+            "a download needs the ticket of a download link: POST "
+            f"/api/v1/sessions/{session_id}/export/tickets",
+        )
     engine = request.app.state.engine
     with _http_errors():
         export, login_token = _tickets(request).redeem(ticket, session_id)

@@ -567,6 +567,7 @@ def api(engine: sa.Engine) -> Iterator[TestClient]:
     app = FastAPI()
     app.include_router(router)
     app.state.engine = engine
+    app.state.export_tickets = review.ExportTickets()
     with TestClient(app) as client:
         yield client
 
@@ -861,7 +862,8 @@ def test_making_a_download_link_needs_a_login_and_valid_parameters(api, tokens, 
     assert api.post(path, json={"format": "xml"}, headers=reviewer).status_code == 422
     missing = api.post("/api/v1/sessions/999999/export/tickets", json={}, headers=reviewer)
     assert missing.status_code == 404 and "999999" in missing.json()["detail"]
-    assert api.get(f"/api/v1/sessions/{signal_id}/export/download").status_code == 422
+    missing = api.get(f"/api/v1/sessions/{signal_id}/export/download")
+    assert missing.status_code == 401 and "ticket of a download link" in missing.json()["detail"]
     forged = api.get(f"/api/v1/sessions/{signal_id}/export/download", params={"ticket": "x" * 43})
     assert forged.status_code == 404
 
