@@ -1020,13 +1020,20 @@ class URRobot:
         if receive is None:
             return
         deadline = time.monotonic() + PROGRAM_START_TIMEOUT_S
+        try:
+            sent_at = receive.getTimestamp()
+        except Exception as exc:
+            self._mark_lost("getTimestamp", exc)
+            return
         while True:
             try:
+                # a sample from after the upload: the one before may still say PLAYING
+                fresh = receive.getTimestamp() > sent_at
                 state = receive.getRuntimeState()
             except Exception as exc:
                 self._mark_lost("getRuntimeState", exc)
                 return
-            if state == RuntimeState.PLAYING:
+            if fresh and state == RuntimeState.PLAYING:
                 return
             if time.monotonic() > deadline:
                 _log.warning(
