@@ -391,24 +391,34 @@ def start_at_contact(
 
 FOLLOW_SPEED_MARGIN = 0.9
 """A followed plan's linear speed command stays below this fraction of its speed zone's limit."""
+FOLLOW_BRAKING_FRACTION = 0.5
+"""The braking a followed plan's speed cap assumes before the near zone, as a fraction of the
+speedL acceleration (half: the robot's response lags the command)."""
 
 
-def follow_speed_cap(motion: MotionPhase, sphere_distance_m: float, limits: SafetyLimits) -> float:
+def follow_speed_cap(
+    motion: MotionPhase, sphere_distance_m: float, limits: SafetyLimits, braking_mps2: float
+) -> float:
     """The fastest linear speed [m/s] a command that follows a plan may ask for:
     :data:`FOLLOW_SPEED_MARGIN` × the limit of the speed zone the TCP is in (SAFETY 5, as the
     supervisor's speed check defines the zones; contact and retract have no followed plan
-    and get the final-approach limit).
+    and get the final-approach limit). Outside the near zone it is also held to what can
+    still brake at ``braking_mps2`` [m/s²] to the near zone's cap at its boundary:
+    ``sqrt(v_near² + 2 a (d - band))``.
 
-    The plans cruise at 80 % of their zone's limit; only the correction toward a plan the robot
-    lags behind (a late cycle, ur_rtde's latency, the UR's acceleration limits) can ask for
-    more, and catching up must not carry the coil over its zone's limit.
+    The plans cruise at 80 % of their zone's limit and stop at the near zone's boundary; only
+    the correction toward a plan the robot lags behind (a late cycle, ur_rtde's latency, the
+    UR's acceleration limits) can ask for more, and catching up must carry the coil neither
+    over its zone's limit nor into the near zone faster than that zone allows.
     """
-    if motion is MotionPhase.FREE:
-        near = not sphere_distance_m > limits.near_sphere_band_m  # NaN: the slower zone
-        limit = limits.speed_near_sphere_mps if near else limits.speed_free_mps
-    else:
-        limit = limits.speed_final_approach_mps
-    return FOLLOW_SPEED_MARGIN * limit
+    near_cap = FOLLOW_SPEED_MARGIN * limits.speed_near_sphere_mps
+    if motion is not MotionPhase.FREE:
+        return FOLLOW_SPEED_MARGIN * limits.speed_final_approach_mps
+    outside = sphere_distance_m - limits.near_sphere_band_m
+    if not outside > 0.0:  # inside the near zone, or NaN: the slower zone
+        return near_cap
+    braking = math.sqrt(near_cap * near_cap + 2.0 * braking_mps2 * outside)
+    return min(FOLLOW_SPEED_MARGIN * limits.speed_free_mps, braking)
 
 
 def _follow(
@@ -593,6 +603,7 @@ def _step(
             facts.motion,
             sphere_surface_distance(T[:3, 3], sphere_centre, setup.sphere_radius),
             params.safety,
+            FOLLOW_BRAKING_FRACTION * params.speed_acceleration,
         )
         if state.phase is Phase.APPROACH:
             return _approach(state, verdict, measurement, tau, params, cap)

@@ -88,8 +88,8 @@ def _parser() -> argparse.ArgumentParser:
     serve = commands.add_parser(
         "serve",
         help="start the console (FastAPI + the controller worker)",
-        description="Start the console server. With no options it runs on the simulator "
-        "(the twin behind the UR controller emulator, driven through ur_rtde), keeps "
+        description="Start the console server. With no options it runs on the MuJoCo twin "
+        "(--robot ur-emulator: the twin behind the UR controller emulator, through ur_rtde), keeps "
         "an SQLite database in the data directory and listens on 127.0.0.1:8000. Every "
         "option can also come from the environment (COILPILOT_HOST, COILPILOT_PORT, ...).",
     )
@@ -100,8 +100,9 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument(
         "--robot",
         default=None,
-        help="ur-emulator (default; ur-emulator:127.x.y.z for another loopback address), "
-        "twin (the twin in the worker, no ur_rtde) or ur:HOST",
+        help="twin (default: the twin in the worker), ur-emulator (the twin behind the UR "
+        "emulator through ur_rtde; ur-emulator:127.x.y.z for another loopback address) or "
+        "ur:HOST",
     )
     serve.add_argument(
         "--tracker", default=None, help="twin (default), openigtlink:HOST:PORT or ndi:HOST"

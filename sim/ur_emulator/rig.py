@@ -316,6 +316,9 @@ def run_via_rtde(
         realtime(realtime_priority) as loop_scheduling,
         frozen_heap(),
     ):
+        # The collection just done may have kept the tracker's receiver from its frames for
+        # longer than their freshness limit: start on a fresh frame, as the worker would.
+        _wait_frame(rig.tracker, "tracker frame with the coil and head visible", _visible)
         record = ex.run(config, prepared, rig=rig)
     scheduling = f"loop {loop_scheduling}, emulator and I/O threads {io_scheduling}"
     return RTDERun(record, slips[0] if slips else 0, scheduling)

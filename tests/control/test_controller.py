@@ -394,14 +394,28 @@ def _facing_plan():
 
 def test_the_follow_cap_is_nine_tenths_of_the_zone_limit_and_the_slower_zone_on_nan():
     limits = ctl.ControllerParams().safety
-    free = MotionPhase.FREE
-    far = ctl.follow_speed_cap(free, limits.near_sphere_band_m + 0.01, limits)
-    near = ctl.follow_speed_cap(free, limits.near_sphere_band_m, limits)
+    free, a = MotionPhase.FREE, 0.5
+    far = ctl.follow_speed_cap(free, limits.near_sphere_band_m + 1.0, limits, a)
+    near = ctl.follow_speed_cap(free, limits.near_sphere_band_m, limits, a)
     assert far == pytest.approx(0.9 * limits.speed_free_mps)
     assert near == pytest.approx(0.9 * limits.speed_near_sphere_mps)
-    assert ctl.follow_speed_cap(free, math.nan, limits) == near
-    final = ctl.follow_speed_cap(MotionPhase.FINAL_APPROACH, 1.0, limits)
+    assert ctl.follow_speed_cap(free, math.nan, limits, a) == near
+    final = ctl.follow_speed_cap(MotionPhase.FINAL_APPROACH, 1.0, limits, a)
     assert final == pytest.approx(0.9 * limits.speed_final_approach_mps)
+
+
+@given(outside=st.floats(0.0, 0.5), braking=st.floats(0.01, 2.0))
+def test_outside_the_near_zone_the_cap_can_brake_to_the_near_cap_at_its_boundary(outside, braking):
+    """Braking from the cap at ``braking`` over the distance left reaches the boundary no
+    faster than the near zone's cap."""
+    limits = ctl.ControllerParams().safety
+    cap = ctl.follow_speed_cap(
+        MotionPhase.FREE, limits.near_sphere_band_m + outside, limits, braking
+    )
+    near = 0.9 * limits.speed_near_sphere_mps
+    at_boundary_sq = cap * cap - 2.0 * braking * outside
+    assert at_boundary_sq <= near * near * (1 + 1e-9)
+    assert near <= cap <= 0.9 * limits.speed_free_mps
 
 
 @settings(max_examples=200, deadline=None)

@@ -10,13 +10,14 @@ serve`` on the twin, bench.console.ConsoleProcess). Every answer must be one of:
   of ``{"loc", "msg"}`` validation errors), never an empty or HTML error page.
 
 No answer may be a 5xx, and after the whole run the server must still be healthy with its
-worker beating and no traceback in its log. The token is logged in again when a generated
+worker beating and no traceback in its log. The credential is renewed when a generated
 request revoked it (``POST /auth/logout``, ``DELETE /tokens/{id}``).
 """
 
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -35,22 +36,54 @@ ADMIN_PASSWORD = "the fuzzed console's admin password"
 
 
 class _Admin:
-    """The administrator's Authorization header, renewed when a request revoked it."""
+    """The administrator's credential for the generated requests: an API token, minted
+    again with a separate login token when a generated request revoked it (``POST
+    /auth/logout``, ``DELETE /tokens/{id}``). Logging in again is the last resort: the
+    generated logins with wrong passwords throttle this address (429, Retry-After)."""
 
     def __init__(self, url: str) -> None:
         self._url = url
+        self._login = ""
         self.header: dict[str, str] = {}
         self.renew()
 
-    def renew(self) -> None:
-        answer = httpx.post(
-            f"{self._url}/api/v1/auth/login",
-            json={"name": "admin", "password": ADMIN_PASSWORD},
+    def _log_in(self) -> None:
+        for _ in range(3):
+            answer = httpx.post(
+                f"{self._url}/api/v1/auth/login",
+                json={"name": "admin", "password": ADMIN_PASSWORD},
+                timeout=10.0,
+                trust_env=False,
+            )
+            if answer.status_code != 429:
+                break
+            time.sleep(float(answer.headers.get("Retry-After", "10")) + 0.5)
+        answer.raise_for_status()
+        self._login = answer.json()["token"]
+
+    def _mint(self) -> httpx.Response:
+        me = httpx.get(
+            f"{self._url}/api/v1/auth/me",
+            headers={"Authorization": f"Bearer {self._login}"},
             timeout=10.0,
             trust_env=False,
         )
-        answer.raise_for_status()
-        self.header = {"Authorization": f"Bearer {answer.json()['token']}"}
+        return httpx.post(
+            f"{self._url}/api/v1/tokens",
+            json={"user_id": me.json().get("id", 1) if me.status_code == 200 else 1,
+                  "name": f"fuzzing-{time.monotonic_ns()}"},
+            headers={"Authorization": f"Bearer {self._login}"},
+            timeout=10.0,
+            trust_env=False,
+        )  # fmt: skip
+
+    def renew(self) -> None:
+        minted = self._mint() if self._login else None
+        if minted is None or minted.status_code != 201:
+            self._log_in()
+            minted = self._mint()
+        minted.raise_for_status()
+        self.header = {"Authorization": f"Bearer {minted.json()['secret']}"}
 
     def valid(self) -> bool:
         return (

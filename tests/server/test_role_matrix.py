@@ -26,6 +26,9 @@ CLINICAL = frozenset({"admin", "operator"})
 WRITERS = frozenset({"admin", "operator", "integration"})
 ADMIN = frozenset({"admin"})
 PUBLIC = frozenset({"public"})
+TICKET = frozenset({"ticket"})
+"""No bearer token: a one-time download ticket is the credential (every request without one,
+from any role, is a 401)."""
 
 POLICY: dict[str, frozenset[str]] = {
     "GET /api/v1/health": PUBLIC,
@@ -76,7 +79,7 @@ POLICY: dict[str, frozenset[str]] = {
     "GET /api/v1/sessions/{session_id}/export/bids": ALL,
     "POST /api/v1/view/keys": ALL,
     "POST /api/v1/sessions/{session_id}/export/tickets": ALL,
-    "GET /api/v1/sessions/{session_id}/export/download": PUBLIC,
+    "GET /api/v1/sessions/{session_id}/export/download": TICKET,
     "GET /api/v1/ten-twenty": ALL,
 }
 LOGOUT = "POST /api/v1/auth/logout"
@@ -174,6 +177,12 @@ def test_every_role_gets_exactly_what_the_policy_allows(console):
         if allowed == PUBLIC:
             if anonymous.status_code in (401, 403):
                 problems.append(f"{endpoint}: public but {anonymous.status_code}")
+            continue
+        if allowed == TICKET:
+            for role, role_headers in [("anonymous", None), *headers.items()]:
+                code = _call(client, endpoint, role_headers).status_code
+                if code != 401:
+                    problems.append(f"{endpoint}: {role} without a ticket got {code}, not 401")
             continue
         if anonymous.status_code != 401:
             problems.append(f"{endpoint}: no token gave {anonymous.status_code}, not 401")

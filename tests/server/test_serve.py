@@ -1,5 +1,5 @@
 """`coilpilot serve` for real: uvicorn in its own process, the UR emulator and the controller
-worker started by the lifespan (the default robot: ur_rtde against the emulated UR), the health
+worker started by the lifespan (robot ur-emulator: ur_rtde against the emulated UR), the health
 endpoint over HTTP, and a clean shutdown that stops the worker, then the emulator."""
 
 from __future__ import annotations
@@ -36,6 +36,8 @@ def test_serve_starts_the_emulator_and_the_worker_reports_health_and_stops_both(
             str(port),
             "--data-dir",
             str(tmp_path),
+            "--robot",
+            "ur-emulator",
         ],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,

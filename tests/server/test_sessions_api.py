@@ -214,47 +214,6 @@ def test_a_session_is_planned_confirmed_reaches_contact_and_finishes_recorded(
     _ok(client.delete("/api/v1/control/lock", headers=op))
 
 
-def test_an_approach_no_console_watches_is_held_and_resumes_with_a_fresh_heartbeat(
-    client, users, prepared
-):
-    op = users["operator"]
-    choice = {
-        "subject_id": prepared["subject"],
-        "calibration_id": prepared["calibration"],
-        "registration_id": prepared["registration"],
-        "target_id": prepared["target"],
-    }
-    sid = _ok(client.post("/api/v1/sessions", json=choice, headers=op), 201)["id"]
-    _ok(client.post("/api/v1/control/lock", headers=op))
-    preview = _ok(client.post(f"/api/v1/sessions/{sid}/plan", headers=op))
-    _ok(
-        client.post(
-            f"/api/v1/sessions/{sid}/confirm", json={"plan_id": preview["plan_id"]}, headers=op
-        )
-    )
-    # The console goes silent (no heartbeat): within about 1 s the approach is held.
-    deadline = time.monotonic() + 15.0
-    while (state := _ok(client.get(f"/api/v1/sessions/{sid}", headers=op))["state"]) != "hold":
-        assert state in ("approaching", "planned"), state
-        assert time.monotonic() < deadline, "the unwatched approach was not held"
-        time.sleep(0.1)
-    with Session(client.app.state.engine) as db:
-        held = db.exec(
-            select(EventLog).where(
-                EventLog.treatment_id == sid, EventLog.kind == "session.held_unwatched"
-            )
-        ).all()
-    assert len(held) == 1 and "went silent" in held[0].payload["reason"], held
-    refused = client.post(f"/api/v1/sessions/{sid}/resume", headers=op)
-    assert refused.status_code == 409 and "heartbeat" in refused.json()["detail"]
-    _ok(client.post("/api/v1/control/heartbeat", headers=op))
-    _ok(client.post(f"/api/v1/sessions/{sid}/resume", headers=op))
-    assert _wait_state(client, op, sid, {"in_contact", "fault", "done"}, 60.0) == "in_contact"
-    _ok(client.post(f"/api/v1/sessions/{sid}/finish", headers=op))
-    assert _wait_state(client, op, sid, {"done", "fault"}, 30.0) == "done"
-    _ok(client.delete("/api/v1/control/lock", headers=op))
-
-
 def test_motion_commands_are_refused_to_reviewers_and_integrations(client, users, prepared):
     made = _ok(
         client.post(

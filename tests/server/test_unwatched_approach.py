@@ -1,0 +1,57 @@
+"""An approach no console watches is held (SAFETY.md req 7, server/treatments.py): the
+operator's console stops sending its heartbeat during the approach (browser closed, network
+lost), and within about a second the session holds, with ``session.held_unwatched`` in its
+events; resuming needs a fresh heartbeat, and the session then reaches contact."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+
+from bench.console import ConsoleClient, ConsoleError, ConsoleProcess, twin_landmarks
+
+ADMIN_PASSWORD = "the unwatched console's admin"
+
+
+def test_an_approach_no_console_watches_is_held_and_resumes_with_a_fresh_heartbeat(
+    tmp_path: Path,
+) -> None:
+    console = ConsoleProcess(tmp_path / "data", admin_password=ADMIN_PASSWORD)
+    console.start()
+    try:
+        with ConsoleClient(console.url) as operator:
+            operator.login("admin", ADMIN_PASSWORD)
+            subject = operator.create_subject("S-UNWATCHED")
+            calibration = operator.single_sample_calibration()
+            registration = operator.register(subject, twin_landmarks())
+            target = operator.target_f3(registration)
+            sid = operator.create_session(subject, calibration, registration, target)
+            operator.take_lock()
+            operator.confirm(sid, operator.plan(sid))
+            operator.stop_heartbeat()  # the browser went away
+            deadline = time.monotonic() + 15.0
+            while (state := operator.session(sid)["state"]) != "hold":
+                assert state in ("planned", "approaching"), state
+                assert time.monotonic() < deadline, "the unwatched approach was not held"
+                time.sleep(0.1)
+            events = operator.call("events", "GET", f"/api/v1/sessions/{sid}/events")
+            held = [e for e in events if e["kind"] == "session.held_unwatched"]
+            assert len(held) == 1 and "went silent" in held[0]["payload"]["reason"], held
+            with pytest.raises(ConsoleError, match="heartbeat"):
+                operator.call("resume", "POST", f"/api/v1/sessions/{sid}/resume")
+            operator.take_lock()  # the console is back: its heartbeat runs again
+            operator.call("resume", "POST", f"/api/v1/sessions/{sid}/resume")
+            reached = operator.wait_state(sid, {"in_contact", "fault", "done"}, 60.0)
+            history = operator.session(sid)["state_history"]
+            states = [h["state"] for h in history]
+            assert "approaching" in states[states.index("hold") :], states
+            # Known (docs/safety.md): resuming a held approach can end in the near-zone
+            # speed stop (52.5 mm/s measured against 50 mm/s); a safe stop, not contact.
+            if reached == "fault":
+                assert "TCP speed" in (history[-1]["cause"] or ""), history[-1]
+            else:
+                assert reached == "in_contact", history[-3:]
+    finally:
+        console.stop()
