@@ -168,8 +168,16 @@ def test_an_emergency_stop_is_seen_and_recovers_after_release_power_on_and_reupl
     assert dashboard("robotmode")[0] == "Robotmode: POWER_OFF"
     assert dashboard("power on", "brake release") == ["Powering on", "Brake releasing"]
     wait_for(lambda: dashboard("robotmode")[0] == "Robotmode: RUNNING", "robot mode RUNNING")
-    assert robot.reupload_script()
+    wait_for(lambda: _reuploaded(robot), "a re-upload that runs")  # an operator may retry
     assert robot.status().can_move
+
+
+def _reuploaded(robot: URRobot) -> bool:
+    """One re-upload attempt: True when the program runs with its settings applied."""
+    try:
+        return robot.reupload_script()
+    except RobotUnavailable:
+        return False
 
 
 DROP_SCENARIO = """

@@ -6,9 +6,10 @@ our URRobot (real ur_rtde 1.6.5) and OpenIGTLinkTracker against an emulator proc
 are generous (the two runs draw different noise and the rtde run's timing is the machine's);
 nothing is timed.
 
-On a loaded machine the supervisor's loop-overrun check (a cycle over 6 ms, SAFETY.md req 7)
-may protective-stop the rtde run early; that trip, and only that one, is then accepted, and
-the figures over the full duration are compared only when the run completed.
+The supervisor's loop-overrun check (a cycle over 6 ms, SAFETY.md req 7) often stops the
+rtde run early, on an idle machine too (seen 6.7 ms; open, docs/ur-emulator.md); that trip,
+and only that one, is then accepted, and the figures over the full duration are compared
+only when the run completed (else that test is skipped with the trip named).
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ def test_the_rtde_run_starts_from_the_same_error_and_ends_within_tolerance_of_th
     d, r = ex.metrics(direct), ex.metrics(through.record)
     assert r["e0_mm"] == pytest.approx(d["e0_mm"], abs=E0_TOLERANCE_MM)
     if through.record.end != "contact":
-        pytest.skip(f"rtde run cut short by the machine's load: {through.record.end}")
+        pytest.skip(f"rtde run cut short by a loop overrun (open, docs/ur-emulator.md): {through.record.end}")
     assert r["duration_s"] == pytest.approx(d["duration_s"])
     assert r["e_final_mm"] == pytest.approx(d["e_final_mm"], abs=E_FINAL_TOLERANCE_MM)
     assert r["fc_final_n"] == pytest.approx(d["fc_final_n"], abs=FC_FINAL_TOLERANCE_N)
