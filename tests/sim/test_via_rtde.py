@@ -65,7 +65,10 @@ def test_the_rtde_run_starts_from_the_same_error_and_ends_within_tolerance_of_th
     d, r = ex.metrics(direct), ex.metrics(through.record)
     assert r["e0_mm"] == pytest.approx(d["e0_mm"], abs=E0_TOLERANCE_MM)
     if through.record.end != "contact":
-        pytest.skip(f"rtde run cut short by a loop overrun (open, docs/ur-emulator.md): {through.record.end}")
+        pytest.skip(
+            f"rtde run cut short by a loop overrun (open, docs/ur-emulator.md): "
+            f"{through.record.end}"
+        )
     assert r["duration_s"] == pytest.approx(d["duration_s"])
     assert r["e_final_mm"] == pytest.approx(d["e_final_mm"], abs=E_FINAL_TOLERANCE_MM)
     assert r["fc_final_n"] == pytest.approx(d["fc_final_n"], abs=FC_FINAL_TOLERANCE_N)
