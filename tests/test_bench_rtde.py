@@ -12,8 +12,6 @@ from typing import Any
 
 import pytest
 
-pytest.importorskip("rtde_control")
-
 from bench import rtde
 from control.errors import InvalidInput
 

@@ -312,9 +312,9 @@ def run_via_rtde(
     below = None if realtime_priority is None else max(1, realtime_priority - 5)
     with (
         realtime(below) as io_scheduling,
+        frozen_heap(),  # its full collection holds the GIL: before the robot's watchdog runs
         rtde_rig(config, host, slips) as rig,
         realtime(realtime_priority) as loop_scheduling,
-        frozen_heap(),
     ):
         # The collection just done may have kept the tracker's receiver from its frames for
         # longer than their freshness limit: start on a fresh frame, as the worker would.

@@ -20,14 +20,13 @@ from typing import Any
 
 import numpy as np
 import pytest
+import rtde_control
+import rtde_receive
 
-rtde_control = pytest.importorskip("rtde_control")
-rtde_receive = pytest.importorskip("rtde_receive")
-
-from control import frames  # noqa: E402
-from control.robot.protocol import RuntimeState, SafetyMode  # noqa: E402
-from control.robot.ur import URConfig, URRobot  # noqa: E402
-from sim.ur_emulator import script  # noqa: E402
+from control import frames
+from control.robot.protocol import RuntimeState, SafetyMode
+from control.robot.ur import URConfig, URRobot
+from sim.ur_emulator import script
 
 HOST, OTHER_HOST = "127.0.0.2", "127.0.0.3"
 ROOT = Path(__file__).resolve().parents[2]

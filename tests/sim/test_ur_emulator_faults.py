@@ -18,8 +18,6 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import pytest
 
-pytest.importorskip("rtde_control")
-
 from control.robot.protocol import SafetyMode
 from control.robot.ur import RobotEventKind, RobotUnavailable, URConfig, URRobot
 from sim.ur_emulator.guide import EmulatorFaults

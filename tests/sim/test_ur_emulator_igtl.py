@@ -19,8 +19,6 @@ from types import MappingProxyType
 import numpy as np
 import pytest
 
-pytest.importorskip("pyigtl")
-
 from control import frames
 from control.errors import InvalidInput
 from control.tracker.openigtlink import (
