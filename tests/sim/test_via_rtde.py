@@ -75,7 +75,7 @@ def test_the_rtde_run_starts_from_the_same_error_and_ends_within_tolerance_of_th
             f"rtde run cut short by a loop overrun (open, docs/ur-emulator.md): "
             f"{through.record.end}"
         )
-    assert r["duration_s"] == pytest.approx(d["duration_s"])
+    assert r["duration_s"] == pytest.approx(d["duration_s"], abs=0.25)  # paced: a few late cycles
     assert r["e_final_mm"] == pytest.approx(d["e_final_mm"], abs=E_FINAL_TOLERANCE_MM)
     assert r["fc_final_n"] == pytest.approx(d["fc_final_n"], abs=FC_FINAL_TOLERANCE_N)
     assert r["safety_trips"] == []
