@@ -43,6 +43,17 @@ def _one_session(tmp_path: Path) -> tuple[Engine, int, WorkerLink]:
     return engine, treatment_id, link
 
 
+def _all_rows_stored(
+    recorder: Recorder, engine: Engine, treatment_id: int, first: int, end: int
+) -> None:
+    """Nothing lost: every row of ``[first, end)`` (over 2 s of 500 Hz) stored, no gap."""
+    assert recorder.stats.lost == 0
+    with Session(engine) as db:
+        assert stored_rows(db, treatment_id) == end - first > 1000
+        assert sequence_gaps(db, treatment_id) == []
+    engine.dispose()
+
+
 def test_every_row_of_a_session_is_stored_and_none_outside_it(tmp_path: Path):
     engine, treatment_id, link = _one_session(tmp_path)
     recorder = Recorder(engine, link, interval_s=0.05, chunk_rows=100)
@@ -143,11 +154,7 @@ def test_a_database_locked_by_another_process_delays_rows_but_loses_none(tmp_pat
     finally:
         recorder.stop()
         link.close()
-    assert recorder.stats.lost == 0
-    with Session(engine) as db:
-        assert stored_rows(db, treatment_id) == end - first > 1000
-        assert sequence_gaps(db, treatment_id) == []
-    engine.dispose()
+    _all_rows_stored(recorder, engine, treatment_id, first, end)
 
 
 def test_a_full_disk_fails_the_writes_until_space_returns_and_loses_no_row(tmp_path: Path):
@@ -180,8 +187,4 @@ def test_a_full_disk_fails_the_writes_until_space_returns_and_loses_no_row(tmp_p
     finally:
         recorder.stop()
         link.close()
-    assert recorder.stats.lost == 0
-    with Session(engine) as db:
-        assert stored_rows(db, treatment_id) == end - first > 1000
-        assert sequence_gaps(db, treatment_id) == []
-    engine.dispose()
+    _all_rows_stored(recorder, engine, treatment_id, first, end)
