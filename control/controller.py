@@ -149,6 +149,12 @@ class Setup:
         return invert(self.T_marker_target)
 
 
+SPEEDL_HEADROOM = 2.0
+"""``speedL``'s acceleration over the plan's largest (linear in m/s², angular in rad/s²): the
+ramp the arm follows the commands with must leave as much again for the correction toward the
+plan (a lagging arm, ur_rtde's period of latency) as the plan's own braking takes."""
+
+
 @dataclass(frozen=True)
 class ControllerParams:
     """Gains and thresholds of the step; every default documented.
@@ -168,7 +174,10 @@ class ControllerParams:
         position_gain: [1/s] plan-following correction of the position error (5: a 1 mm lag
             adds 5 mm/s), small against the zone speeds.
         rotation_gain: [1/s] the same for the orientation error.
-        speed_acceleration: [m/s²] ``speedL`` acceleration; the plan already limits its own.
+        speed_acceleration: [m/s²] ``speedL`` acceleration (the UR applies it to rotation
+            too, in rad/s²); at least :data:`SPEEDL_HEADROOM` × every acceleration of the
+            approach plan, linear and angular, so the correction toward the plan is never
+            starved by the plan's own braking.
         stop_deceleration: [m/s²] ``stopL`` deceleration on a stop.
         retract_distance_m: retract along −(coil axis) [m] (SAFETY.md req 1: ≥ 15 mm).
         retract_speed_mps: retract speed [m/s] (req 1: ≤ 50 mm/s; 80 % of it).
@@ -204,6 +213,19 @@ class ControllerParams:
             float_field(self, name, low=0.0, low_open=True)
         for name, high in (("contact_baseline_cycles", 100), ("contact_confirm_cycles", 50)):
             int_field(self, name, low=1, high=high)
+        plan_accel = max(
+            self.approach.accel_far_mps2,
+            self.approach.accel_near_mps2,
+            self.approach.accel_final_mps2,
+            self.approach.angular_accel_radps2,
+        )
+        if not self.speed_acceleration >= SPEEDL_HEADROOM * plan_accel:
+            raise InvalidInput(
+                f"ControllerParams.speed_acceleration must be at least {SPEEDL_HEADROOM:g} × the "
+                f"approach plan's largest acceleration ({plan_accel:g} m/s² or rad/s²), i.e. "
+                f">= {SPEEDL_HEADROOM * plan_accel:g}, got {self.speed_acceleration:g}: lower "
+                "the plan's accelerations or raise speed_acceleration"
+            )
         if not self.retract_distance_m >= self.safety.retract_distance_min_m:
             raise InvalidInput(
                 "ControllerParams.retract_distance_m must be at least the safety minimum "

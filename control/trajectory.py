@@ -126,8 +126,12 @@ class ApproachLimits:
     """Width of the slow zone around the sphere [m] (SAFETY 5: 50 mm)."""
     angular_speed_radps: float = 0.5
     """Coil angular speed limit [rad/s] (≈ 29°/s: a point 0.1 m off the axis moves 50 mm/s)."""
-    angular_accel_radps2: float = 1.0
-    """Coil angular acceleration [rad/s²]."""
+    angular_accel_radps2: float = 0.5
+    """Coil angular acceleration [rad/s²]. Half the controller's ``speedL`` acceleration, as
+    the linear ``accel_far_mps2`` is (``ControllerParams`` requires that headroom): the UR
+    ramps rotation at the same acceleration as translation, and a plan that used it all left
+    nothing for the correction toward the plan, so through ur_rtde (one period more of
+    latency) the arm fell behind the plan's braking and entered the near zone at 53-73 mm/s."""
     contact_overshoot_m: float = 0.01
     """Phase 3 continues this far past ``x_f`` [m]; reaching its end without contact is a fault."""
     retreat_m: float = 0.005

@@ -17,6 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from control import controller as ctl
+from control import trajectory as tr
 from control.commands import ForceMode, ForceModeStop, SetCompliance, SpeedL, StopL, ZeroFtSensor
 from control.errors import InvalidInput
 from control.frames import make_transform, matrix_to_ur_pose, rotation_with_z_axis, rotvec_to_matrix
@@ -274,6 +275,17 @@ def test_params_reject_a_retract_shorter_than_the_safety_minimum():
         ctl.ControllerParams(retract_speed_mps=0.06)
 
 
+def test_params_require_speedl_headroom_over_every_plan_acceleration():
+    # The default plan uses half of speedL's 1 m/s² (linear) and 1 rad/s² (angular).
+    ctl.ControllerParams(speed_acceleration=1.0)
+    with pytest.raises(InvalidInput, match=r"speed_acceleration must be at least 2 × .* >= 1"):
+        ctl.ControllerParams(speed_acceleration=0.99)
+    turning = tr.ApproachLimits(angular_accel_radps2=1.0)  # the whole ramp: no headroom
+    with pytest.raises(InvalidInput, match=r"largest acceleration \(1 m/s² or rad/s²\)"):
+        ctl.ControllerParams(approach=turning)
+    ctl.ControllerParams(approach=turning, speed_acceleration=2.0)
+
+
 def test_a_15_mm_head_jump_in_contact_ends_force_control_with_a_retract():
     world = World(home())
     state = started(world)
@@ -384,7 +396,6 @@ def test_the_per_cycle_state_copy_equals_dataclasses_replace():
 
 
 def _facing_plan():
-    from control import trajectory as tr
 
     R = rotation_with_z_axis(np.array([-1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]))
     T = make_transform(R, [0.4, 0.0, 0.0])

@@ -18,9 +18,12 @@ from control import segments as sg
 from control import trajectory as tr
 from control.errors import InvalidInput, InvalidTransform, PlanningError
 
-LIMITS = tr.ApproachLimits(speed_far_mps=0.25, speed_near_mps=0.05, speed_final_mps=0.01)
-"""Limits at the SAFETY.md zone caps (the defaults are 80 % of them): the hand values below
-are computed for these round numbers."""
+LIMITS = tr.ApproachLimits(
+    speed_far_mps=0.25, speed_near_mps=0.05, speed_final_mps=0.01, angular_accel_radps2=1.0
+)
+"""Limits at the SAFETY.md zone caps (the defaults are 80 % of them) and an angular
+acceleration of 1 rad/s² (the default is 0.5): the hand values below are computed for these
+round numbers."""
 FEW = settings(max_examples=25, deadline=None)
 centres = arrays(np.float64, 3, elements=st.floats(-0.5, 0.5))
 """Head centres and contact points [m], each coordinate in [-0.5, 0.5]."""
