@@ -62,6 +62,7 @@ from control.ipc import (
     session_summary,
 )
 from control.loop import make_safe
+from control.realtime import kernel_preemption
 from control.robot.protocol import CONTROL_PERIOD_S, Robot
 from control.safety import Reaction
 from control.telemetry import Flag, TelemetryRing
@@ -916,6 +917,11 @@ def worker_main(
 
     try:
         scheduling = _realtime(config.realtime_priority)
+        preemption = kernel_preemption()
+        if preemption.good_enough:
+            _log.info("%s", preemption.describe())
+        else:
+            _log.warning("%s", preemption.describe())
         # A full collection holds the GIL for tens of milliseconds: done before the robot
         # connects, since from then on the robot's watchdog must be kicked (a collection
         # after connecting stopped a UR program whose watchdog allows 100 ms).
@@ -928,6 +934,7 @@ def worker_main(
             robot=type(robot).__name__,
             tracker=type(tracker).__name__,
             scheduling=scheduling,
+            kernel_preemption=preemption.model,
             session=session_summary(worker.session),
         )
         # What exists now lives as long as the process: keep it out of the collector's

@@ -194,6 +194,7 @@ def create_app(settings: Settings) -> FastAPI:
             )
             ready = link.start()
             _log.info("%s", ready.message)
+            app.state.kernel_preemption = ready.data.get("kernel_preemption")
             app.state.link = link
             app.state.started_monotonic = time.monotonic()
             recorder = Recorder(engine, link)
@@ -337,6 +338,7 @@ def create_app(settings: Settings) -> FastAPI:
                 "pid": worker.pid,
                 "reason": worker.reason,
                 "heartbeat_age_s": None if heartbeat is None else round(heartbeat, 4),
+                "kernel_preemption": getattr(request.app.state, "kernel_preemption", None),
             },
             "telemetry_age_s": telemetry_age,
             "database": {"reachable": database_error is None, "error": database_error},

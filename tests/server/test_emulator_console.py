@@ -45,11 +45,10 @@ def test_a_session_through_ur_rtde_ends_safely_with_its_samples_and_a_kill_frees
             try:
                 session_id = operator.drive_to_contact()
             except ConsoleError as exc:
-                # Known, open (docs/ur-emulator.md): through ur_rtde the approach overshoots
-                # the near zone's 50 mm/s (52-73 mm/s measured) and the speed check stops it.
-                # (or the loop overrun through ur_rtde, also open): either is a safe stop.
-                known = ("keep-out sphere" in str(exc)) or ("control cycle took" in str(exc))
-                assert known, exc
+                # Known (docs/ur-emulator.md): this VM's kernel wakes a sleeping real-time
+                # thread up to several ms late, and the supervisor's loop-overrun check (3
+                # periods) stops the session: a safe stop, the only one accepted here.
+                assert "control cycle took" in str(exc), exc
                 session_id = int(operator.call("sessions", "GET", "/api/v1/sessions")[0]["id"])
                 operator.call("abort", "POST", f"/api/v1/sessions/{session_id}/abort", json={})
             else:

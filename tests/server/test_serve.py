@@ -16,6 +16,7 @@ import pytest
 from support.net import free_port
 
 from control.errors import InvalidInput
+from control.realtime import kernel_preemption
 from server.settings import load_settings
 
 
@@ -60,6 +61,8 @@ def test_serve_starts_the_emulator_and_the_worker_reports_health_and_stops_both(
         assert body is not None and body["status"] == "ok", body
         assert body["worker"]["alive"] and body["robot"] == "ur-emulator"
         assert body["session"]["state"] == "idle"
+        # the worker read this machine's kernel preemption model and reports it
+        assert body["worker"]["kernel_preemption"] == kernel_preemption().model
         worker_pid = body["worker"]["pid"]
         assert tmp_path.is_dir()
         process.send_signal(signal.SIGINT)

@@ -31,6 +31,9 @@ def test_an_approach_no_console_watches_is_held_and_resumes_with_a_fresh_heartbe
             operator.take_lock()
             operator.confirm(sid, operator.plan(sid))
             operator.stop_heartbeat()  # the browser went away
+            # The stored state follows the worker's asynchronously: it may still read "idle"
+            # or "target_set" for a moment after the confirmation.
+            operator.wait_state(sid, {"planned", "approaching", "hold", "fault", "done"}, 15.0)
             deadline = time.monotonic() + 15.0
             while (state := operator.session(sid)["state"]) in ("planned", "approaching"):
                 assert time.monotonic() < deadline, "the unwatched approach was not held"
@@ -39,7 +42,7 @@ def test_an_approach_no_console_watches_is_held_and_resumes_with_a_fresh_heartbe
             # reaction; anything else must be a non-moving state with its cause.
             row = operator.session(sid)
             if state != "hold":  # seen once under CI load: the plan left before the approach
-                assert state in ("target_set", "fault", "done"), state
+                assert state in ("fault", "done"), state
                 pytest.skip(f"the approach ended in {state} first: {row['state_history'][-2:]}")
             events = operator.call("events", "GET", f"/api/v1/sessions/{sid}/events")
             held = [e for e in events if e["kind"] == "session.held_unwatched"]
@@ -52,11 +55,6 @@ def test_an_approach_no_console_watches_is_held_and_resumes_with_a_fresh_heartbe
             history = operator.session(sid)["state_history"]
             states = [h["state"] for h in history]
             assert "approaching" in states[states.index("hold") :], states
-            # Known (docs/safety.md): resuming a held approach can end in the near-zone
-            # speed stop (52.5 mm/s measured against 50 mm/s); a safe stop, not contact.
-            if reached == "fault":
-                assert "TCP speed" in (history[-1]["cause"] or ""), history[-1]
-            else:
-                assert reached == "in_contact", history[-3:]
+            assert reached == "in_contact", history[-3:]
     finally:
         console.stop()
