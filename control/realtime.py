@@ -3,10 +3,12 @@
 The worker's 2 ms loop sleeps between cycles (ur_rtde's ``waitPeriod``) and must wake within a
 period or two. On a kernel built without preemption (``PREEMPT_NONE``, or ``voluntary``) a
 SCHED_FIFO thread woken by its timer waits until the kernel work occupying that CPU reaches a
-preemption point, which can take milliseconds: measured on the development VM, a bare
-``time.sleep(1.5 ms)`` at SCHED_FIFO overshot by more than 4 ms a few times every 30 s, and
-the supervisor's loop-overrun check (3 periods, SAFETY.md req 7) then stops the session
-(docs/ur-emulator.md). ``full`` preemption makes such waits short; PREEMPT_RT bounds them.
+preemption point, which can take milliseconds. ``full`` preemption makes such waits short;
+PREEMPT_RT bounds them. (The model is one cause of late wake-ups, not the only one: on the
+development VM, PREEMPT_NONE with virtual CPUs that halt when idle, a bare
+``time.sleep(1.5 ms)`` at SCHED_FIFO overshot by more than 4 ms a few times a minute, and the
+supervisor's loop-overrun check, 3 periods, SAFETY.md req 7, then stops the session;
+docs/ur-emulator.md has the measurements.)
 
 :func:`kernel_preemption` finds the model, in this order: ``/sys/kernel/realtime`` (``1`` on a
 PREEMPT_RT kernel), ``/sys/kernel/debug/sched/preempt`` (the dynamic model, current one in

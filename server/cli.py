@@ -224,6 +224,19 @@ def _parser() -> argparse.ArgumentParser:
     rtde_bench.add_argument("--speed-s", type=float, default=1.0, help="speedL phase [s]")
     rtde_bench.add_argument("--host", default="127.0.0.11", help="the emulator's address")
     rtde_bench.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    compare_bench = target.add_parser(
+        "compare-rtde",
+        help="a scenario (default E3) on the direct twin and through ur_rtde, compared",
+        description="Run the scenario on the lock-step twin, then through URRobot (ur_rtde) "
+        "against a UR emulator up to ATTEMPTS times; report how each attempt ended, the "
+        "difference of e and F_c over the force control both ran, and for a completed "
+        "attempt each figure against the stated tolerance (bench/compare_rtde.py).",
+    )
+    compare_bench.add_argument(
+        "scenario", type=Path, nargs="?", default=None, help="scenario file (default: E3)"
+    )
+    compare_bench.add_argument("--attempts", type=int, default=3, help="runs through ur_rtde")
+    compare_bench.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     return parser
 
 
@@ -296,6 +309,15 @@ def _bench(args: argparse.Namespace) -> int:
 
         argv = ["--minutes", str(args.minutes), "--opens", str(args.opens)]
         review.main([*argv, *(["--out", str(args.out)] if args.out else [])])
+        return 0
+    if args.bench == "compare-rtde":
+        from bench import compare_rtde  # noqa: PLC0415 (ur_rtde only when asked)
+
+        try:
+            path = args.scenario or compare_rtde.DEFAULT_SCENARIO
+            emit(compare_rtde.measure(path, args.attempts), args.out)
+        except CoilPilotError as exc:
+            return _fail("bench compare-rtde", exc)
         return 0
     if args.bench == "faults":
         from bench import faults  # noqa: PLC0415
