@@ -63,11 +63,11 @@ _log = logging.getLogger("uvicorn.error")  # the server's lifecycle lines go wit
 API = "/api/v1"
 
 
-def _backend_spec(settings: Settings) -> backends.BackendSpec:
-    return backends.BackendSpec(
-        robot=backends.parse_robot(settings.robot),
-        tracker=backends.parse_tracker(settings.tracker),
-    )
+def _backend_spec(settings: Settings) -> tuple[backends.BackendSpec, str]:
+    """The worker's backends, with ``--robot auto`` resolved for this machine, and why."""
+    robot, why = backends.resolve_robot(backends.parse_robot(settings.robot))
+    spec = backends.BackendSpec(robot=robot, tracker=backends.parse_tracker(settings.tracker))
+    return spec, why
 
 
 def _start_emulator(spec: backends.BackendSpec) -> EmulatorProcess | None:
@@ -184,7 +184,9 @@ def create_app(settings: Settings) -> FastAPI:
                 generated,
                 API,
             )
-        spec = _backend_spec(settings)
+        spec, why = _backend_spec(settings)
+        _log.info("%s", why)
+        app.state.robot = spec.robot.text
         app.state.installation = _installation(settings, spec)
         emulator = _start_emulator(spec)
         try:
@@ -349,7 +351,7 @@ def create_app(settings: Settings) -> FastAPI:
                 "write_errors": stats.errors,
             },
             "session": link.session,
-            "robot": settings.robot,
+            "robot": request.app.state.robot,
             "tracker": settings.tracker,
             "uptime_s": round(time.monotonic() - request.app.state.started_monotonic, 1),
         }

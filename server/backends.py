@@ -2,7 +2,12 @@
 
 Robot:
 
-* ``ur-emulator[:<address>]`` (the simulator's default): the real robot code path on the
+* ``auto`` (the default): ``ur-emulator`` when this machine's kernel can hold the worker's
+  2 ms loop (its preemption model is full, lazy or PREEMPT_RT: control.realtime), else
+  ``twin``; :func:`resolve_robot` says which and why, and the console logs it. On a kernel
+  without preemption a sleeping real-time thread wakes milliseconds late, and through ur_rtde
+  the supervisor's loop-overrun stop ends sessions within seconds (docs/ur-emulator.md);
+* ``ur-emulator[:<address>]``: the real robot code path on the
   twin. The console starts the UR controller emulator (sim.ur_emulator, its own process, the
   twin inside, on loopback ``127.0.0.2`` unless given) and the worker drives it with
   :class:`~control.robot.ur.URRobot` through the unmodified ur_rtde client, exactly as it
@@ -33,6 +38,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from control.errors import InvalidInput
+from control.realtime import Preemption, kernel_preemption
 from control.robot.protocol import Robot
 from control.tracker.protocol import Tracker
 from control.worker import BackendFactory
@@ -42,7 +48,7 @@ from sim.ur_emulator.server import EmulatorConfig
 
 _HOST = re.compile(r"^[A-Za-z0-9](?:[A-Za-z0-9.\-]{0,251}[A-Za-z0-9])?$")
 
-ROBOT_FORMS = "ur-emulator, ur-emulator:<127.x.y.z>, twin or ur:<host>"
+ROBOT_FORMS = "auto, ur-emulator, ur-emulator:<127.x.y.z>, twin or ur:<host>"
 EMULATOR_HOST = "127.0.0.2"
 """The loopback address the UR emulator serves by default (its ports are UR's, fixed)."""
 EMULATOR_WATCHDOG_HZ = 10.0
@@ -73,11 +79,20 @@ def _host(text: str, what: str) -> str:
 
 @dataclass(frozen=True)
 class RobotChoice:
-    """A parsed ``--robot`` value: ``kind`` ``twin``, ``ur-emulator`` or ``ur`` (with
-    ``host`` for the last two)."""
+    """A parsed ``--robot`` value: ``kind`` ``auto``, ``twin``, ``ur-emulator`` or ``ur``
+    (with ``host`` for the last two)."""
 
     kind: str
     host: str | None = None
+
+    @property
+    def text(self) -> str:
+        """The ``--robot`` value that selects exactly this choice."""
+        if self.kind == "ur-emulator":
+            return "ur-emulator" if self.host == EMULATOR_HOST else f"ur-emulator:{self.host}"
+        if self.kind == "ur":
+            return f"ur:{self.host}"
+        return self.kind
 
 
 @dataclass(frozen=True)
@@ -90,14 +105,14 @@ class TrackerChoice:
 
 
 def parse_robot(text: str) -> RobotChoice:
-    """``ur-emulator[:<loopback address>]``, ``twin`` or ``ur:<host>``.
+    """``auto``, ``ur-emulator[:<loopback address>]``, ``twin`` or ``ur:<host>``.
 
     Raises:
         InvalidInput: anything else (the message lists the allowed forms).
     """
     value = text.strip()
-    if value == "twin":
-        return RobotChoice("twin")
+    if value in ("twin", "auto"):
+        return RobotChoice(value)
     if value == "ur-emulator":
         return RobotChoice("ur-emulator", EMULATOR_HOST)
     if value.startswith("ur-emulator:"):
@@ -115,6 +130,30 @@ def parse_robot(text: str) -> RobotChoice:
     if value.startswith("ur:") and value[3:]:
         return RobotChoice("ur", _host(value[3:], "robot ur:<host>"))
     raise InvalidInput(f"robot must be {ROBOT_FORMS}, got {text!r}")
+
+
+def resolve_robot(
+    choice: RobotChoice, preemption: Preemption | None = None
+) -> tuple[RobotChoice, str]:
+    """The robot ``choice`` stands for on this machine, and why, in words.
+
+    ``auto`` becomes ``ur-emulator`` when the kernel's preemption model can hold the 2 ms loop
+    (``preemption``, default :func:`control.realtime.kernel_preemption`), else ``twin``;
+    every other choice is itself.
+    """
+    if choice.kind != "auto":
+        return choice, f"robot {choice.text} (configured)"
+    found = kernel_preemption() if preemption is None else preemption
+    if found.good_enough:
+        return RobotChoice("ur-emulator", EMULATOR_HOST), (
+            f"robot auto -> ur-emulator: {found.describe()}; the worker drives the twin "
+            "through ur_rtde, the real robot code path"
+        )
+    return RobotChoice("twin"), (
+        f"robot auto -> twin: kernel preemption '{found.model}' ({found.source}) cannot hold "
+        "the 2 ms loop through ur_rtde (sessions would end in loop-overrun stops, "
+        "docs/ur-emulator.md); --robot ur-emulator runs that path anyway"
+    )
 
 
 def parse_tracker(text: str) -> TrackerChoice:
@@ -162,6 +201,8 @@ class BackendSpec:
     faults: TwinFaults | None = None
 
     def __post_init__(self) -> None:
+        if self.robot.kind == "auto":
+            raise InvalidInput("robot auto must be resolved first (resolve_robot)")
         if self.tracker.kind == "twin" and self.robot.kind == "ur":
             raise InvalidInput(
                 "tracker twin needs robot twin or ur-emulator (the twin's physics moves its "

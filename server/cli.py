@@ -100,9 +100,10 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument(
         "--robot",
         default=None,
-        help="twin (default: the twin in the worker), ur-emulator (the twin behind the UR "
-        "emulator through ur_rtde; ur-emulator:127.x.y.z for another loopback address) or "
-        "ur:HOST",
+        help="auto (default: ur-emulator where the kernel can hold the 2 ms loop through "
+        "ur_rtde, else twin; the log says which and why), twin (the twin in the worker), "
+        "ur-emulator (the twin behind the UR emulator through ur_rtde; ur-emulator:127.x.y.z "
+        "for another loopback address) or ur:HOST",
     )
     serve.add_argument(
         "--tracker", default=None, help="twin (default), openigtlink:HOST:PORT or ndi:HOST"

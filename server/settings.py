@@ -29,10 +29,11 @@ class Settings(BaseSettings):
         data_dir: directory of the SQLite database and exports (created on start).
         database_url: SQLAlchemy URL; empty = ``sqlite:///<data_dir>/coilpilot.db``. PostgreSQL:
             ``postgresql+psycopg://user:password@host/db``.
-        robot: ``twin`` (the default: the twin in the worker process), ``ur-emulator[:<127.x.y.z>]``
-            (the twin behind the UR controller emulator, driven through ur_rtde like a real
-            UR; not the default yet: its approach trips the near-zone speed limit, see
-            docs/ur-emulator.md) or ``ur:<host>`` (a UR5e; deployments must set it).
+        robot: ``auto`` (the default: ``ur-emulator`` where the kernel can hold the 2 ms loop
+            through ur_rtde, else ``twin``; server.backends.resolve_robot), ``twin`` (the
+            twin in the worker process), ``ur-emulator[:<127.x.y.z>]`` (the twin behind the
+            UR controller emulator, driven through ur_rtde like a real UR) or ``ur:<host>``
+            (a UR5e; deployments must set it).
         tracker: ``twin``, ``openigtlink:<host>:<port>`` or ``ndi:<host>``.
         host, port: where the console listens (loopback by default: put a TLS reverse proxy in
             front to serve a network).
@@ -52,7 +53,7 @@ class Settings(BaseSettings):
 
     data_dir: Path = DEFAULT_DATA_DIR
     database_url: str = ""
-    robot: str = "twin"
+    robot: str = "auto"
     tracker: str = "twin"
     host: str = "127.0.0.1"
     port: int = Field(default=8000, ge=1, le=65535)

@@ -345,7 +345,7 @@ def robot_status(request: Request, user: CurrentPrincipal) -> dict[str, Any]:
     flags = [] if message is None else message["flags"]
     view: dict[str, Any] = json_safe(
         {
-            "backend": request.app.state.settings.robot,
+            "backend": request.app.state.robot,
             "worker_alive": health.alive,
             "can_move": Flag.ROBOT_CAN_MOVE.name in flags,
             "tcp_pose": None if message is None else message["tcp_pose"],

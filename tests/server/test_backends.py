@@ -7,6 +7,7 @@ import pickle
 import pytest
 
 from control.errors import InvalidInput
+from control.realtime import Preemption
 from server import backends
 from sim.faults import TwinFaults
 from sim.twin import TwinParams
@@ -15,6 +16,7 @@ from sim.twin import TwinParams
 @pytest.mark.parametrize(
     ("text", "kind", "host"),
     [
+        ("auto", "auto", None),
         ("twin", "twin", None),
         ("ur-emulator", "ur-emulator", "127.0.0.2"),
         ("ur-emulator:127.0.0.9", "ur-emulator", "127.0.0.9"),
@@ -25,6 +27,25 @@ from sim.twin import TwinParams
 def test_robot_forms(text, kind, host):
     choice = backends.parse_robot(text)
     assert (choice.kind, choice.host) == (kind, host)
+    assert backends.parse_robot(choice.text) == choice  # the text selects the same choice
+
+
+@pytest.mark.parametrize(
+    ("model", "robot"), [("rt", "ur-emulator"), ("full", "ur-emulator"), ("none", "twin")]
+)
+def test_auto_takes_the_ur_rtde_path_only_where_the_kernel_can_hold_the_loop(model, robot):
+    kernel = Preemption(model, "a test", dynamic=True)
+    chosen, why = backends.resolve_robot(backends.parse_robot("auto"), kernel)
+    assert chosen.text == robot and why.startswith(f"robot auto -> {robot}"), why
+    if robot == "twin":
+        assert "cannot hold the 2 ms loop" in why and "--robot ur-emulator" in why
+    configured = backends.parse_robot("ur-emulator:127.0.0.9")
+    assert backends.resolve_robot(configured, kernel) == (
+        configured,
+        "robot ur-emulator:127.0.0.9 (configured)",
+    )
+    with pytest.raises(InvalidInput, match="robot auto must be resolved first"):
+        backends.BackendSpec(robot=backends.parse_robot("auto"))
 
 
 @pytest.mark.parametrize("text", ["", "ur", "ur:", "UR:1.2.3.4", "robot", "ur:bad host", "ur:-x"])

@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -17,29 +18,22 @@ from support.net import free_port
 
 from control.errors import InvalidInput
 from control.realtime import kernel_preemption
+from server.backends import parse_robot, resolve_robot
 from server.settings import load_settings
 
 
-def test_serve_starts_the_emulator_and_the_worker_reports_health_and_stops_both(tmp_path: Path):
+def serve(tmp_path: Path, *options: str) -> tuple[dict[str, Any], str]:
+    """Run ``coilpilot serve`` with ``options`` until its health is ok, stop it with SIGINT
+    (asserting a clean exit and that its worker is gone); the health answer and the output."""
     port = free_port()
     env = {
         **os.environ,
         "COILPILOT_WORKER_READY_TIMEOUT_S": "60",
         "COILPILOT_VISER_PORT": str(free_port()),
     }
+    command = [sys.executable, "-m", "server.cli", "serve", "--port", str(port)]
     process = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "server.cli",
-            "serve",
-            "--port",
-            str(port),
-            "--data-dir",
-            str(tmp_path),
-            "--robot",
-            "ur-emulator",
-        ],
+        [*command, "--data-dir", str(tmp_path), *options],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -59,8 +53,7 @@ def test_serve_starts_the_emulator_and_the_worker_reports_health_and_stops_both(
             assert process.poll() is None, process.stdout.read() if process.stdout else ""
             time.sleep(0.2)
         assert body is not None and body["status"] == "ok", body
-        assert body["worker"]["alive"] and body["robot"] == "ur-emulator"
-        assert body["session"]["state"] == "idle"
+        assert body["worker"]["alive"] and body["session"]["state"] == "idle"
         # the worker read this machine's kernel preemption model and reports it
         assert body["worker"]["kernel_preemption"] == kernel_preemption().model
         worker_pid = body["worker"]["pid"]
@@ -70,17 +63,37 @@ def test_serve_starts_the_emulator_and_the_worker_reports_health_and_stops_both(
         output = process.stdout.read() if process.stdout else ""
         assert process.returncode == 0, output
         assert "controller worker stopped" in output
-        assert "worker ready: robot URRobot, tracker EmulatorStylusGuide" in output
-        assert "UR emulator stopped (exit code 0)" in output
-        assert output.index("controller worker stopped") < output.index("UR emulator stopped")
         with pytest.raises(ProcessLookupError):
             os.kill(worker_pid, 0)
+        return body, output
     finally:
         if process.poll() is None:
             process.kill()
             process.wait(10)
         if process.stdout is not None:
             process.stdout.close()
+
+
+def test_serve_starts_the_emulator_and_the_worker_reports_health_and_stops_both(tmp_path: Path):
+    body, output = serve(tmp_path, "--robot", "ur-emulator")
+    assert body["robot"] == "ur-emulator"
+    assert "robot ur-emulator (configured)" in output
+    assert "worker ready: robot URRobot, tracker EmulatorStylusGuide" in output
+    assert "UR emulator stopped (exit code 0)" in output
+    assert output.index("controller worker stopped") < output.index("UR emulator stopped")
+
+
+def test_serve_by_default_takes_the_ur_rtde_path_where_the_kernel_can_hold_the_loop(
+    tmp_path: Path,
+):
+    chosen, why = resolve_robot(parse_robot("auto"))
+    body, output = serve(tmp_path)
+    assert body["robot"] == chosen.text and why in output
+    if chosen.kind == "ur-emulator":
+        assert "worker ready: robot URRobot" in output
+    else:  # this VM (docs/ur-emulator.md): the direct twin, and the log says why
+        assert "worker ready: robot TwinRobot" in output and "UR emulator" not in output
+        assert "cannot hold the 2 ms loop" in why
 
 
 @pytest.mark.parametrize(
