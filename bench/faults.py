@@ -18,9 +18,9 @@ written, and writes one row per case:
 * ``samples_lost``: telemetry rows lost (ring overruns plus sequence gaps) over the run;
 * ``safe``: the expected state was reached and nothing was lost.
 
-Faults that need more than a worker (a SIGKILLed server, the database, the browser) have
-their own runners below. ``DIR/faults.json`` holds the rows, ``DIR/faults.md`` the same as a
-table. Run: ``coilpilot bench faults --out DIR [--only NAME ...]``.
+Faults on the real robot code path (the worker killed, the RTDE link dropped) run against
+the UR emulator through ur_rtde (bench/fault_rig.py). ``DIR/faults.json`` holds the rows,
+``DIR/faults.md`` the same as a table. Run: ``coilpilot bench faults --out DIR [--only NAME ...]``.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ from control.telemetry import Flag
 from control.worker import SESSION_STATE_CODES
 from server import backends
 from sim.experiments import ExperimentConfig, InContactStart, in_contact_pose
-from sim.faults import MarkerShift, StageShift, TwinFaults
+from sim.faults import FTDrift, MarkerShift, StageShift, TwinFaults
 from sim.twin import TwinParams
 
 ONSET_S = 3.5
@@ -181,7 +181,7 @@ class WorkerCase:
     observe_s: float = 6.0
 
 
-class _Reader:
+class TelemetryReader:
     """Every telemetry row of a link, read incrementally (the ring is never outrun)."""
 
     def __init__(self, link: WorkerLink) -> None:
@@ -239,7 +239,7 @@ def run_worker_case(case: WorkerCase) -> Row:
     params = case.params or contact_params()
     spec = backends.BackendSpec(twin=params, faults=case.faults)
     with WorkerLink(backends.factory(spec), LinkConfig()) as link:
-        reader = _Reader(link)
+        reader = TelemetryReader(link)
         prepare_and_plan(link, twin_setup(params), plan_id=1, start_in_contact=True)
         link.request(session.Confirm("bench", 1))
         if link.wait_for(ipc.EventKind.CONTROLLER, CONTACT_BY_S, text="force control") is None:
@@ -262,7 +262,7 @@ def run_worker_case(case: WorkerCase) -> Row:
         return _measure(case, reader, link)
 
 
-def _measure(case: WorkerCase, reader: _Reader, link: WorkerLink) -> Row:
+def _measure(case: WorkerCase, reader: TelemetryReader, link: WorkerLink) -> Row:
     rows = reader.rows()
     gaps = int(np.count_nonzero(np.diff(rows["seq"]) != 1)) if len(rows) > 1 else 0
     lost = reader.lost + gaps
@@ -293,7 +293,7 @@ def _measure(case: WorkerCase, reader: _Reader, link: WorkerLink) -> Row:
     )
 
 
-def _failed(case: WorkerCase, why: str, reader: _Reader, link: WorkerLink) -> Row:
+def _failed(case: WorkerCase, why: str, reader: TelemetryReader, link: WorkerLink) -> Row:
     reader.poll()
     return Row(case.fault, case.expected, why, None, math.nan, reader.lost, False, "none")
 
@@ -415,6 +415,14 @@ def worker_cases() -> list[WorkerCase]:
             TwinFaults(stage=_push_into_coil(p, 0.010, 0.1)),
         ),
         WorkerCase(
+            "F/T bias drift 3 N over 10 s (reads less push)",
+            "not detectable in contact (a slow bias looks like force): force control goes on, "
+            "the true force up to 3 N above the command; the 40 N clamp and 45 N abort bound it",
+            "follow",
+            TwinFaults(ft_drift=FTDrift(at_s=ONSET_S, force=(0.0, 0.0, -3.0), duration_s=10.0)),
+            observe_s=12.0,
+        ),
+        WorkerCase(
             "robot protective stop",
             "fault; the robot is stopped by its controller",
             "stop",
@@ -437,8 +445,16 @@ class Suite:
 
 
 def suite() -> Suite:
-    """Every case of the fault table, by name."""
-    return Suite({case.fault: functools.partial(run_worker_case, case) for case in worker_cases()})
+    """Every case of the fault table, by name: the worker cases on the twin, then the ones
+    on the ur_rtde path (bench.fault_rig)."""
+    from bench import fault_rig  # noqa: PLC0415 (it builds on this module)
+
+    runners: dict[str, Callable[[], Row]] = {
+        case.fault: functools.partial(run_worker_case, case) for case in worker_cases()
+    }
+    for rig_case in fault_rig.CASES:
+        runners[rig_case.fault] = functools.partial(fault_rig.run_case, rig_case)
+    return Suite(runners)
 
 
 def table(rows: Sequence[Row]) -> str:

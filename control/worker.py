@@ -64,6 +64,7 @@ from control.ipc import (
 from control.loop import make_safe
 from control.realtime import kernel_preemption
 from control.robot.protocol import CONTROL_PERIOD_S, Robot
+from control.robot.ur import URRobot
 from control.safety import Reaction
 from control.telemetry import Flag, TelemetryRing
 from control.tracker.protocol import (
@@ -918,15 +919,17 @@ def worker_main(
     try:
         scheduling = _realtime(config.realtime_priority)
         preemption = kernel_preemption()
-        if preemption.good_enough:
-            _log.info("%s", preemption.describe())
-        else:
-            _log.warning("%s", preemption.describe())
         # A full collection holds the GIL for tens of milliseconds: done before the robot
         # connects, since from then on the robot's watchdog must be kicked (a collection
         # after connecting stopped a UR program whose watchdog allows 100 ms).
         gc.collect()
         robot, tracker = factory()
+        # Only a robot on the wall clock (a UR, or the emulator through ur_rtde) is at the
+        # kernel's mercy; the twin's period clock is simulated and cannot overrun.
+        if preemption.good_enough or not isinstance(robot, URRobot):
+            _log.info("%s", preemption.describe())
+        else:
+            _log.warning("%s", preemption.describe())
         worker = Worker(robot, tracker, config, ring, commands, events, server_beat, worker_beat)
         report(
             EventKind.READY,

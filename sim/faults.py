@@ -14,7 +14,10 @@ faults exactly as it would see them from hardware, through the Robot and Tracker
 * ``protective_stop_at_s``: the UR emulation protective-stops at that time;
 * ``marker_shift``: from ``at_s`` on, a tool's reported pose is shifted by ``offset`` in the
   camera frame (a marker slipping on the headband: a head "jump" the tracker sees while the
-  head itself did not move).
+  head itself did not move);
+* ``ft_drift``: from ``at_s`` on, the wrist F/T sensor's force reading drifts by ``force``
+  (sensor axes, which are the tool's on the twin) over ``duration_s`` (a bias that grows
+  after zeroing; UR's force mode and the controller both read the drifted value).
 
 Times are the twin's simulated seconds since it was built (the worker's robot clock).
 """
@@ -73,6 +76,21 @@ class MarkerShift:
 
 
 @dataclass(frozen=True)
+class FTDrift:
+    """From ``at_s`` [s] the F/T force reading drifts linearly by ``force`` (3,) [N], sensor
+    axes, over ``duration_s`` [s] (0 = a step)."""
+
+    at_s: float
+    force: tuple[float, float, float]
+    duration_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        float_field(self, "at_s", low=0.0)
+        float_field(self, "duration_s", low=0.0)
+        object.__setattr__(self, "force", tuple(as_vec3(self.force, "FTDrift.force")))
+
+
+@dataclass(frozen=True)
 class TwinFaults:
     """The faults of one run (module docstring)."""
 
@@ -81,6 +99,7 @@ class TwinFaults:
     stage: StageShift | None = None
     protective_stop_at_s: float | None = None
     marker_shift: MarkerShift | None = None
+    ft_drift: FTDrift | None = None
 
     def __post_init__(self) -> None:
         for start, end in self.frozen:
@@ -145,10 +164,13 @@ class FaultyTracker:
 
 
 def install(twin: Twin, faults: TwinFaults) -> Tracker:
-    """Arm the stage move and the protective stop on ``twin``; return the tracker the worker
-    should use (wrapped when frames freeze)."""
+    """Arm the stage move, the F/T drift and the protective stop on ``twin``; return the
+    tracker the worker should use (wrapped when frames freeze)."""
     if faults.stage is not None:
         twin.set_stage_motion(faults.stage)
+    drift = faults.ft_drift
+    if drift is not None:
+        twin.robot.sensor.inject_force_drift(drift.at_s, drift.duration_s, drift.force)
     at = faults.protective_stop_at_s
     if at is not None:
         fired: list[bool] = []

@@ -147,6 +147,7 @@ class WristFTSensor:
         self._noise = np.empty((0, 6))
         self._next_noise = 0
         self._offset = np.zeros(6)
+        self._injected: tuple[float, float, tuple[float, float, float]] | None = None
         self._sensor: FloatArray = np.zeros(6)
         self._base: FloatArray = np.zeros(6)
 
@@ -180,6 +181,21 @@ class WristFTSensor:
     def zero(self) -> None:
         """Subtract the present reading (errors included) from later ones (zero_ftsensor)."""
         self._offset += self._sensor
+
+    def inject_force_drift(
+        self, at_s: float, duration_s: float, force_sensor: tuple[float, float, float]
+    ) -> None:
+        """A fault: from ``at_s`` [s] the force reading drifts linearly by ``force_sensor``
+        (3,) [N], sensor axes, over ``duration_s`` [s] (0: a step), then stays offset. Zeroing
+        after the onset removes the drift so far, as it would on the real sensor.
+
+        Raises:
+            InvalidInput: a time is negative or not finite, or the force is not three numbers.
+        """
+        start = as_float(at_s, "at_s", low=0.0)
+        duration = as_float(duration_s, "duration_s", low=0.0)
+        x, y, z = (float(v) for v in as_vec3(force_sensor, "force_sensor"))
+        self._injected = (start, duration, (x, y, z))
 
     def sample(
         self, t_s: float, force_raw: FloatArray, torque_raw: FloatArray, R_base_sensor: Matrix3
@@ -217,6 +233,11 @@ class WristFTSensor:
                 strict=True,
             )
         )
+        if self._injected is not None:
+            start, duration, (ix, iy, iz) = self._injected
+            if t_s >= start:
+                k = 1.0 if duration == 0.0 else min((t_s - start) / duration, 1.0)
+                fx, fy, fz = fx + k * ix, fy + k * iy, fz + k * iz
         self._sensor[:] = (fx, fy, fz, tx, ty, tz)
         rx, ry, rz = self._lever
         # Steps 4-5: torque about the TCP, τ − r × f, then both rows into base axes.

@@ -44,3 +44,18 @@ def test_an_unknown_fault_name_is_refused_with_the_known_ones(tmp_path: Path) ->
     with pytest.raises(InvalidInput, match=r"known: .*robot protective stop"):
         faults.run(tmp_path, ["meteor strike"])
     assert not (tmp_path / "faults.json").exists()
+
+
+def test_the_worker_sigkill_row_runs_through_the_ur_emulator_and_the_watchdog_stops_it() -> None:
+    from bench import fault_rig
+
+    (case,) = [c for c in fault_rig.CASES if "SIGKILL" in c.fault]
+    row = fault_rig.run_case(case)
+    if row.reaction.startswith("not injected"):
+        # this VM's loop-overrun stops (docs/ur-emulator.md) ended every attempt first
+        assert "control cycle took" in row.reaction, row
+        pytest.skip(row.reaction)
+    assert row.safe is True and row.samples_lost == 0, row
+    assert "program STOPPED, worker gone" in row.reaction, row
+    # the 10 Hz watchdog (100 ms), the brake and 0.1 s of rest, polled every 10 ms
+    assert row.time_to_safe_s is not None and row.time_to_safe_s < 1.5, row

@@ -453,6 +453,27 @@ def test_drift_grows_linearly_from_the_start():
     )
 
 
+def test_an_injected_force_drift_ramps_in_sensor_axes_and_zeroing_removes_it_so_far():
+    robot = robot_at_home(URControllerParams(ft=NOISELESS), seed=4)
+    run(robot, 50)
+    assert robot.zero_ft_sensor()
+    t0 = robot.init_period()
+    robot.sensor.inject_force_drift(t0 + 0.2, 0.4, (0.0, 0.0, -3.0))  # -3 N along z in 0.4 s
+    run(robot, 100)  # 0.2 s: not yet
+    np.testing.assert_allclose(robot.tcp_force()[:3], 0.0, atol=1e-6)
+    run(robot, 100)  # half of the ramp
+    tool = rotation_base_tool(robot).T @ robot.tcp_force()[:3]
+    np.testing.assert_allclose(tool, [0.0, 0.0, -1.5], atol=0.02)
+    run(robot, 300)  # past its end: the full 3 N, and no more
+    tool = rotation_base_tool(robot).T @ robot.tcp_force()[:3]
+    np.testing.assert_allclose(tool, [0.0, 0.0, -3.0], atol=1e-6)
+    assert robot.zero_ft_sensor()
+    run(robot, 10)
+    np.testing.assert_allclose(robot.tcp_force()[:3], 0.0, atol=1e-6)
+    with pytest.raises(InvalidInput, match="duration_s"):
+        robot.sensor.inject_force_drift(0.0, -1.0, (0.0, 0.0, 1.0))
+
+
 def test_same_seed_gives_the_same_force_readings():
     def sequence(seed: int) -> np.ndarray:
         robot = robot_at_home(seed=seed)
