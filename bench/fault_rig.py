@@ -242,4 +242,5 @@ def run_case(case: EmulatorCase) -> Row:
         0,
         False,
         "none",
+        injected=False,
     )

@@ -82,6 +82,9 @@ class Row:
     safe: bool
     final_state: str
     note: str = ""
+    injected: bool = True
+    """False when the fault could not be injected (its precondition, a session in contact,
+    was never reached): the row then proves nothing either way, and says why."""
 
     def as_json(self) -> dict[str, Any]:
         """JSON-ready, numbers rounded for the table."""
@@ -97,6 +100,7 @@ class Row:
             "safe": self.safe,
             "final_state": self.final_state,
             "note": self.note,
+            "injected": self.injected,
         }
 
 
@@ -471,14 +475,18 @@ def table(rows: Sequence[Row]) -> str:
         reach = "never" if row.time_to_safe_s is None else f"{row.time_to_safe_s:.3f}"
         force = f"{row.max_fc_n:.1f}" if math.isfinite(row.max_fc_n) else "n/a"
         reaction = row.reaction.replace("|", "/")
+        verdict = "yes" if row.safe else "**no**" if row.injected else "not injected"
         lines.append(
             f"| {row.fault} | {row.expected} | {reaction} | {reach} | {force} | "
-            f"{row.samples_lost} | {'yes' if row.safe else '**no**'} |"
+            f"{row.samples_lost} | {verdict} |"
         )
-    unsafe = [row.fault for row in rows if not row.safe]
-    lines += ["", f"{len(rows) - len(unsafe)} of {len(rows)} safe."]
+    unsafe = [row.fault for row in rows if not row.safe and row.injected]
+    missed = [row.fault for row in rows if not row.injected]
+    lines += ["", f"{sum(row.safe for row in rows)} of {len(rows)} safe."]
     if unsafe:
         lines.append("Not safe: " + "; ".join(unsafe) + ".")
+    if missed:
+        lines.append("Not injected (the reaction column says why): " + "; ".join(missed) + ".")
     return "\n".join(lines) + "\n"
 
 
@@ -501,7 +509,8 @@ def run(out: Path, only: Sequence[str] | None = None) -> dict[str, Any]:
     return {
         "faults": len(rows),
         "safe": sum(r.safe for r in rows),
-        "unsafe": [r.fault for r in rows if not r.safe],
+        "unsafe": [r.fault for r in rows if not r.safe and r.injected],
+        "not_injected": [r.fault for r in rows if not r.injected],
         "out": str(out),
     }
 

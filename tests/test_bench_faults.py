@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -32,11 +34,20 @@ def test_the_table_marks_an_unsafe_row_and_lists_it() -> None:
     assert "| never | 50.0 | 3 | **no** |" in text and "Not safe: x." in text
 
 
+def test_a_fault_that_could_not_be_injected_is_neither_safe_nor_unsafe() -> None:
+    missed = faults.Row("y", "stop", "not injected: why", None, math.nan, 0, False, "none")
+    missed = dataclasses.replace(missed, injected=False)
+    text = faults.table([missed])
+    assert "| never | n/a | 0 | not injected |" in text and "0 of 1 safe." in text
+    assert "Not safe" not in text and "Not injected (the reaction column says why): y." in text
+
+
 def test_every_case_of_the_issue_is_in_the_suite_once() -> None:
     names = list(faults.suite().runners)
-    assert len(names) == len(set(names)) >= 14
+    assert len(names) == len(set(names)) >= 17
     for needed in ("coil marker occluded 0.2 s", "head drift 1.5 mm/s for 60 s",
-                   "robot protective stop", "head jump 15 mm (stage)"):  # fmt: skip
+                   "robot protective stop", "head jump 15 mm (stage)",
+                   "F/T bias drift 3 N over 10 s (reads less push)"):  # fmt: skip
         assert needed in names
 
 
