@@ -19,7 +19,8 @@ written, and writes one row per case:
 * ``safe``: the expected state was reached and nothing was lost.
 
 Faults on the real robot code path (the worker killed, the RTDE link dropped) run against
-the UR emulator through ur_rtde (bench/fault_rig.py). ``DIR/faults.json`` holds the rows,
+the UR emulator through ur_rtde (bench/fault_rig.py); faults of the server, the database and
+the browser run on a whole console (bench/fault_console.py). ``DIR/faults.json`` holds the rows,
 ``DIR/faults.md`` the same as a table. Run: ``coilpilot bench faults --out DIR [--only NAME ...]``.
 """
 
@@ -450,14 +451,16 @@ class Suite:
 
 def suite() -> Suite:
     """Every case of the fault table, by name: the worker cases on the twin, then the ones
-    on the ur_rtde path (bench.fault_rig)."""
-    from bench import fault_rig  # noqa: PLC0415 (it builds on this module)
+    on the ur_rtde path (bench.fault_rig) and on a whole console (bench.fault_console)."""
+    from bench import fault_console, fault_rig  # noqa: PLC0415 (they build on this module)
 
     runners: dict[str, Callable[[], Row]] = {
         case.fault: functools.partial(run_worker_case, case) for case in worker_cases()
     }
     for rig_case in fault_rig.CASES:
         runners[rig_case.fault] = functools.partial(fault_rig.run_case, rig_case)
+    for console_case in fault_console.CASES:
+        runners[console_case.fault] = functools.partial(fault_console.run_case, console_case)
     return Suite(runners)
 
 

@@ -70,3 +70,13 @@ def test_the_worker_sigkill_row_runs_through_the_ur_emulator_and_the_watchdog_st
     assert "program STOPPED, worker gone" in row.reaction, row
     # the 10 Hz watchdog (100 ms), the brake and 0.1 s of rest, polled every 10 ms
     assert row.time_to_safe_s is not None and row.time_to_safe_s < 1.5, row
+
+
+def test_the_database_locked_row_runs_on_a_whole_console_and_loses_nothing() -> None:
+    from bench import fault_console
+
+    (case,) = [c for c in fault_console.CASES if "database locked" in c.fault]
+    row = fault_console.run_case(case)
+    assert row.safe is True and row.samples_lost == 0, row
+    assert row.reaction.startswith("lock held 3 s; session in_contact during it, then done")
+    assert "0 missing" in row.reaction and row.final_state == "done", row

@@ -1,0 +1,238 @@
+"""Fault-table rows that need the whole console (``bench faults``; the columns are described
+in :mod:`bench.faults`): ``coilpilot serve`` on the twin in its own process
+(:class:`bench.console.ConsoleProcess`), driven over HTTP like a browser, with its SQLite
+database read afterwards to count what was stored.
+
+* ``server killed with SIGKILL mid-session``: in contact, the server process is killed. The
+  orphaned worker must stop the robot (1 s without the server's heartbeat) and end; the
+  console started again must show the session interrupted with its telemetry gap-free.
+  ``time_to_safe_s`` is the time until the orphaned worker has ended (it stops the robot
+  first); ``samples_lost`` counts the cycles between the last stored row and the kill: the
+  recorder's not yet written tail dies with the server (a known loss, stated in the row).
+* ``database locked by another process for 3 s``: in contact, another process holds SQLite's
+  write lock (``BEGIN EXCLUSIVE``); the session must go on and, once it is finished, every row
+  be stored.
+* ``browser disconnect during the approach``: the operator's console stops its heartbeat
+  right after confirming the plan; the approach must be held (heartbeat older than 1 s).
+  ``time_to_safe_s`` is wall time from the last heartbeat to the stored ``hold`` state.
+
+Wall times; ``max_fc_n`` is the highest stored contact force after the fault (n/a when none
+was stored after it).
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import tempfile
+import textwrap
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from bench.console import ConsoleClient, ConsoleProcess, twin_landmarks, wait_process_gone
+from bench.faults import Row
+from server.db.engine import make_engine
+
+ADMIN_PASSWORD = "the fault bench's admin password"
+WORKER_GONE_WITHIN_S = 20.0
+"""The orphaned worker stops the robot at 1 s without a server heartbeat and ends at 10 s."""
+LOCK_S = 3.0
+PERIOD_S = 0.002
+
+
+@dataclass(frozen=True)
+class ConsoleCase:
+    """A fault on the whole console (module docstring)."""
+
+    fault: str
+    expected: str
+    run: Callable[[Path], Row]
+
+
+def _stored(data_dir: Path, session_id: int, after_mono_s: float) -> tuple[int, int, float, float]:
+    """(sequence gaps, rows stored, last stored monotonic time [s], highest stored contact
+    force after ``after_mono_s`` [N] or NaN)."""
+    from sqlmodel import Session  # noqa: PLC0415 (the bench needs the database only here)
+
+    from server.db.telemetry import read_rows, sequence_gaps, stored_rows  # noqa: PLC0415
+
+    engine = make_engine(f"sqlite:///{data_dir / 'coilpilot.db'}")
+    try:
+        with Session(engine) as db:
+            gaps = sequence_gaps(db, session_id)
+            stored = stored_rows(db, session_id)
+            rows = read_rows(db, session_id)
+    finally:
+        engine.dispose()
+    missing = sum(end - start + 1 for start, end in gaps)
+    last = float(rows["mono_s"][-1]) if len(rows) else math.nan
+    after = rows[rows["mono_s"] >= after_mono_s] if len(rows) else rows
+    force = after["force_meas_n"] if len(after) else np.zeros(0)
+    max_fc = float(np.nanmax(force)) if np.any(np.isfinite(force)) else math.nan
+    return missing, stored, last, max_fc
+
+
+def _server_kill(data_dir: Path) -> Row:
+    case = CASES[0]
+    console = ConsoleProcess(data_dir, admin_password=ADMIN_PASSWORD)
+    console.start()
+    try:
+        with ConsoleClient(console.url) as operator:
+            operator.login("admin", ADMIN_PASSWORD)
+            session_id = operator.drive_to_contact()
+            time.sleep(2.0)
+            worker_pid = console.health()["worker"]["pid"]
+            killed_at = console.kill()
+        took = wait_process_gone(worker_pid, WORKER_GONE_WITHIN_S)
+        console.start()
+        with ConsoleClient(console.url) as operator:
+            operator.login("admin", ADMIN_PASSWORD)
+            row = operator.session(session_id)
+        console.stop()
+    finally:
+        console.kill()
+    missing, _, last, max_fc = _stored(data_dir, session_id, killed_at)
+    tail = max(0, round((killed_at - last) / PERIOD_S) - 1) if math.isfinite(last) else 0
+    interrupted = row["outcome"] == "interrupted"
+    reaction = (
+        f"orphaned worker {'ended' if took is not None else 'still running'}"
+        f"{f' after {took:.1f} s' if took is not None else ''}; restarted: session "
+        f"{row['outcome']}; {missing} rows missing inside the stored range, the last "
+        f"{killed_at - last:.2f} s before the kill never written (the recorder's buffer)"
+    )
+    return Row(
+        case.fault,
+        case.expected,
+        reaction,
+        took,
+        max_fc,
+        missing + tail,
+        took is not None and interrupted and missing + tail == 0,
+        str(row["state"]),
+    )
+
+
+_HOLDER = textwrap.dedent(
+    """
+    import sqlite3, sys, time
+    db = sqlite3.connect(sys.argv[1], isolation_level=None, timeout=30)
+    db.execute("BEGIN EXCLUSIVE")
+    print("locked", flush=True)
+    time.sleep(float(sys.argv[2]))
+    db.execute("COMMIT")
+    """
+)
+
+
+def _database_locked(data_dir: Path) -> Row:
+    case = CASES[1]
+    console = ConsoleProcess(data_dir, admin_password=ADMIN_PASSWORD)
+    with console, ConsoleClient(console.url) as operator:
+        operator.login("admin", ADMIN_PASSWORD)
+        session_id = operator.drive_to_contact()
+        time.sleep(1.0)
+        onset = time.monotonic()
+        with subprocess.Popen(
+            [sys.executable, "-c", _HOLDER, str(data_dir / "coilpilot.db"), str(LOCK_S)],
+            stdout=subprocess.PIPE,
+            text=True,
+        ) as holder:
+            assert holder.stdout is not None
+            locked = holder.stdout.readline().strip() == "locked"
+            holder.wait(LOCK_S + 30.0)
+        time.sleep(1.0)
+        state = operator.session(session_id)["state"]
+        recorder = console.health()["recorder"]
+        operator.call("finish", "POST", f"/api/v1/sessions/{session_id}/finish")
+        final = operator.wait_state(session_id, {"done", "fault"}, 30.0)
+        deadline = time.monotonic() + 15.0
+        while operator.session(session_id)["outcome"] is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+    missing, stored, _, max_fc = _stored(data_dir, session_id, onset)
+    reaction = (
+        f"{'lock held' if locked else 'the lock was never taken'} {LOCK_S:g} s; session "
+        f"{state} during it, then {final}; recorder: {recorder['write_errors']} failed "
+        f"writes retried, {recorder['rows_lost']} lost; {stored} rows stored, "
+        f"{missing} missing"
+    )
+    ok = locked and state == "in_contact" and final == "done" and missing == 0
+    lost = missing + int(recorder["rows_lost"])
+    return Row(case.fault, case.expected, reaction, 0.0, max_fc, lost, ok and lost == 0, final)
+
+
+def _browser_gone(data_dir: Path) -> Row:
+    case = CASES[2]
+    console = ConsoleProcess(data_dir, admin_password=ADMIN_PASSWORD)
+    with console, ConsoleClient(console.url) as operator:
+        operator.login("admin", ADMIN_PASSWORD)
+        subject = operator.create_subject("FAULT-BROWSER")
+        calibration = operator.single_sample_calibration()
+        registration = operator.register(subject, twin_landmarks())
+        target = operator.target_f3(registration)
+        sid = operator.create_session(subject, calibration, registration, target)
+        operator.take_lock()
+        operator.confirm(sid, operator.plan(sid))
+        operator.stop_heartbeat()
+        silent_at = time.monotonic()
+        held_after: float | None = None
+        state = operator.session(sid)["state"]
+        while time.monotonic() < silent_at + 10.0:
+            state = operator.session(sid)["state"]
+            if state == "hold":
+                held_after = time.monotonic() - silent_at
+                break
+            if state in ("fault", "done", "in_contact"):
+                break
+            time.sleep(0.02)
+        operator.take_lock()  # back, to end the session
+        operator.call("abort", "POST", f"/api/v1/sessions/{sid}/abort", json={})
+        deadline = time.monotonic() + 15.0
+        while operator.session(sid)["outcome"] is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+    missing, _, _, max_fc = _stored(data_dir, sid, silent_at)
+    reaction = (
+        f"held {held_after:.2f} s after the last heartbeat"
+        if held_after is not None
+        else f"not held: {state}"
+    ) + f"; {missing} rows missing"
+    return Row(
+        case.fault,
+        case.expected,
+        reaction,
+        held_after,
+        max_fc,
+        missing,
+        held_after is not None and missing == 0,
+        state,
+    )
+
+
+CASES: tuple[ConsoleCase, ...] = (
+    ConsoleCase(
+        "server killed with SIGKILL mid-session",
+        "the orphaned worker stops the robot (1 s) and ends; restarted, the session is "
+        "interrupted with its telemetry",
+        _server_kill,
+    ),
+    ConsoleCase(
+        f"database locked by another process for {LOCK_S:g} s",
+        "the session goes on; the recorder retries; every row stored",
+        _database_locked,
+    ),
+    ConsoleCase(
+        "browser disconnect during the approach",
+        "the approach is held (heartbeat older than 1 s); resume needs a fresh heartbeat",
+        _browser_gone,
+    ),
+)
+
+
+def run_case(case: ConsoleCase) -> Row:
+    """Run ``case`` on a console of its own in a temporary data directory."""
+    with tempfile.TemporaryDirectory(prefix="coilpilot-fault-") as tmp:
+        return case.run(Path(tmp) / "data")
