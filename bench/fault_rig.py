@@ -199,7 +199,13 @@ def _attempt(case: EmulatorCase, emulator: EmulatorProcess) -> Row | str:
             lost = reader.lost + gaps
             health = link.health()
             worker = "worker gone" if not health.alive else f"worker: {link.session.get('cause')}"
-            reaction = f"program {state.split(' ')[0] or 'unknown'}, {worker}"
+            rest = "coil at rest" if truth.at_rest() else "coil not at rest"
+            reaction = f"program {state.split(' ')[0] or 'unknown'}, {rest}, {worker}"
+            if state.startswith("PLAYING"):
+                reaction += (
+                    " (ur_rtde reconnects in the background and uploads its control script "
+                    "again, which runs without our watchdog; docs/ur-emulator.md)"
+                )
             return Row(
                 fault=case.fault,
                 expected=case.expected,

@@ -67,7 +67,7 @@ def test_the_worker_sigkill_row_runs_through_the_ur_emulator_and_the_watchdog_st
         assert "control cycle took" in row.reaction, row
         pytest.skip(row.reaction)
     assert row.safe is True and row.samples_lost == 0, row
-    assert "program STOPPED, worker gone" in row.reaction, row
+    assert "program STOPPED, coil at rest, worker gone" in row.reaction, row
     # the 10 Hz watchdog (100 ms), the brake and 0.1 s of rest, polled every 10 ms
     assert row.time_to_safe_s is not None and row.time_to_safe_s < 1.5, row
 
