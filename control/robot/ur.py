@@ -522,6 +522,7 @@ class URRobot:
         self._closed = False
         self._link_error: str | None = None
         self._settings_confirmed = False
+        self._link_was_down = False
         self._damping = config.force_mode_damping
         self._gain_scaling = config.force_mode_gain_scaling
         self._watchdog_hz = config.watchdog_min_frequency_hz
@@ -645,6 +646,7 @@ class URRobot:
             return False
         if self._link_error is not None:
             return self._refuse(call, f"the link is down ({self._link_error}); reconnect()")
+        self._link_was_down = False  # the program uploaded now is ours: not to be stopped
         if not self._check(call, self._invoke(call, control.reuploadScript)):
             return False
         self._await_program()
@@ -653,9 +655,9 @@ class URRobot:
 
     def reconnect(self) -> bool:
         """Reconnect whichever interface is disconnected, re-upload the control script when
-        the program is not running (the RTDE watchdog stopped it while the link was down; an
-        interface ur_rtde reconnected by itself in the background does not restart it), and
-        re-apply damping, gain scaling and the watchdog (blocking).
+        the program is not running (the RTDE watchdog stopped it while the link was down, or
+        :meth:`status` stopped the one ur_rtde uploaded by itself when it reconnected in the
+        background), and re-apply damping, gain scaling and the watchdog (blocking).
 
         Returns:
             False if an interface could not reconnect or the link broke again while the
@@ -684,6 +686,7 @@ class URRobot:
             if not ok:
                 return self._refuse(name, "failed (robot unreachable); the link stays down")
         self._link_error = None
+        self._link_was_down = False  # what runs from now on gets our settings next
         self._last_timestamp, self._last_data_s = math.nan, self._clock()
         if not self._program_playing(receive):
             # The program stopped while the link was down (the RTDE watchdog does that) and
@@ -808,6 +811,7 @@ class URRobot:
         self._unrecognised = ()
         if self._closed or self._link_error is not None:
             self._settings_confirmed = False
+            self._link_was_down = True
             return _unknown_status()
         try:
             timestamp = self._query("getTimestamp", receive.getTimestamp)
@@ -818,15 +822,34 @@ class URRobot:
             )
             if not (receive_up is True and self._fresh(timestamp)):
                 self._settings_confirmed = False
+                self._link_was_down = True
                 return _unknown_status()
             runtime = self._runtime_state(self._query("getRuntimeState", receive.getRuntimeState))
             safety = self._safety_mode(self._query("getSafetyMode", receive.getSafetyMode))
         except _LinkLost:
             return _unknown_status()
         connected = control_up is True
+        if not connected:
+            self._link_was_down = True
+        elif running and self._link_was_down and not self._settings_confirmed:
+            running = self._stop_unconfirmed_program(control)
         if not (connected and running):
             self._settings_confirmed = False
         return RobotStatus(runtime, safety, running, connected, float(cast(float, timestamp)))
+
+    def _stop_unconfirmed_program(self, control: ControlInterface) -> bool:
+        """The link is back and a program runs that our settings were never applied to:
+        ur_rtde 1.6.5 reconnects by itself after a drop and uploads its control script
+        again, a program without our RTDE watchdog. Stop it (stopScript); motion needs
+        :meth:`reupload_script` or :meth:`reconnect` anyway. Returns whether it still runs."""
+        _log.warning(
+            "the link to %s is back with a control script running that our settings "
+            "(watchdog, damping, gain scaling) were not applied to: stopped; "
+            "reupload_script() or reconnect() before motion",
+            self._config.host,
+        )
+        self._invoke("stopScript", control.stopScript)
+        return False
 
     # ------------------------------------------------------------------ realtime commands
 
@@ -1092,6 +1115,7 @@ class URRobot:
             self._stop_script(control)
             raise RobotUnavailable(message)
         self._settings_confirmed = True
+        self._link_was_down = False
         self._logged.clear()
         if self._use_keeper:
             period_s = 1.0 / (KEEPER_KICKS_PER_WATCHDOG_PERIOD * self._watchdog_hz)

@@ -779,10 +779,41 @@ def test_changes_while_disconnected_are_reported_on_restore():
     assert kinds(robot.poll_events()) == [ur.RobotEventKind.CONNECTION_LOST]
     rig.receive.returns["isConnected"] = True
     rig.receive.returns["getSafetyMode"] = int(SafetyMode.PROTECTIVE_STOP)
+    mark = rig.mark()
     assert kinds(robot.poll_events()) == [
         ur.RobotEventKind.CONNECTION_RESTORED,
         ur.RobotEventKind.PROTECTIVE_STOP,
+        ur.RobotEventKind.PROGRAM_STOPPED,  # the unconfirmed program was stopped (below)
     ]
+    assert "stopScript" in rig.names(mark)
+
+
+def test_a_program_running_when_the_link_comes_back_is_stopped_until_reuploaded():
+    """ur_rtde 1.6.5 reconnects by itself after a drop and uploads its control script again,
+    a program without our watchdog: URRobot stops it as soon as it sees the link back, once,
+    and a reupload (which re-applies the settings) makes the robot movable again."""
+    robot, rig = connected()
+    assert robot.status().program_running
+    rig.receive.returns["isConnected"] = False
+    assert not robot.status().connected
+    rig.receive.returns["isConnected"] = True  # back, the program (a new one) running
+    mark = rig.mark()
+    status = robot.status()
+    assert status.connected and not status.program_running and not robot.settings_confirmed
+    assert rig.names(mark).count("stopScript") == 1
+    assert not robot.speed_l(np.zeros(6), 1.0, 0.0)  # no motion until the settings are back
+    assert robot.reupload_script()
+    mark = rig.mark()
+    assert robot.status().can_move and "stopScript" not in rig.names(mark)
+    assert robot.speed_l(np.zeros(6), 1.0, 0.0)
+
+
+def test_a_fresh_connection_never_stops_its_own_program():
+    robot, rig = connected()
+    mark = rig.mark()
+    for _ in range(5):
+        assert robot.status().can_move
+    assert "stopScript" not in rig.names(mark)
 
 
 def test_an_unrecognised_value_is_an_event_once():
