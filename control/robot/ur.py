@@ -36,7 +36,9 @@ its caller:
   without it (program not running, an interface disconnected, no new RTDE data, a binding
   exception; ur_rtde's own reconnect after a socket error re-uploads its script),
   commands other than the stops return ``False`` until a re-upload or reconnect has applied
-  the settings again. Force mode never runs with settings this backend did not apply.
+  the settings again. Force mode never runs with settings this backend did not apply, and a
+  program found running when the link comes back, which those settings were not applied to
+  (ur_rtde's own re-upload, without our watchdog), is stopped by :meth:`~URRobot.status`.
 * **No stale readings**: reads return NaN-filled arrays (6,) when the link is down, the
   RTDE timestamp has not advanced for :attr:`URConfig.stale_after_s` (ur_rtde's getters
   keep returning the last sample for up to its 2.5 s read deadline), or the reading is
