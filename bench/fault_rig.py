@@ -156,7 +156,8 @@ def _attempt(case: EmulatorCase, emulator: EmulatorProcess) -> Row | str:
     spec = backends.BackendSpec(robot=backends.parse_robot(f"ur-emulator:{HOST}"), twin=params)
     truth = _Truth(HOST, emulator.igtl_port or igtl.IGTL_PORT)
     try:
-        with WorkerLink(backends.factory(spec), LinkConfig()) as link:
+        guard = backends.worker_death_guard(spec)  # as the console does
+        with WorkerLink(backends.factory(spec), LinkConfig(), on_worker_died=guard) as link:
             reader = TelemetryReader(link)
             deadline = time.monotonic() + ALIVE_BY_S
             while not (health := link.health()).alive:  # READY comes before the first cycle

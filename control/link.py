@@ -26,7 +26,7 @@ import queue
 import threading
 import time
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from multiprocessing.context import SpawnProcess
 from typing import Any
@@ -100,9 +100,18 @@ class Health:
 class WorkerLink:
     """One worker process and its channels (module docstring). Not picklable."""
 
-    def __init__(self, factory: BackendFactory, config: LinkConfig | None = None) -> None:
+    def __init__(
+        self,
+        factory: BackendFactory,
+        config: LinkConfig | None = None,
+        *,
+        on_worker_died: Callable[[str], None] | None = None,
+    ) -> None:
         self._factory = factory
         self.config = config or LinkConfig()
+        self._on_worker_died = on_worker_died
+        self._stopping = False
+        self._died_reported = False
         self._ctx = mp.get_context("spawn")
         self._process: SpawnProcess | None = None
         self.ring: TelemetryRing | None = None
@@ -178,6 +187,7 @@ class WorkerLink:
         process = self._process
         if process is None:
             return None
+        self._stopping = True
         if process.is_alive():
             try:
                 self._commands.put(Envelope(0, Shutdown("server stopping")), timeout=0.5)
@@ -377,14 +387,29 @@ class WorkerLink:
             except queue.Empty:
                 if self._process is not None and not self._process.is_alive():
                     self._exited.set()
+                    self._report_death(self._process.exitcode)
                 continue
             except (EOFError, OSError):
                 self._exited.set()
+                self._report_death(None if self._process is None else self._process.exitcode)
                 return
             if not isinstance(event, WorkerEvent):
                 _log.error("unexpected object from the worker: %r", event)
                 continue
             self._record(event)
+
+    def _report_death(self, exitcode: int | None) -> None:
+        """The worker process ended without :meth:`stop`: call ``on_worker_died`` once (the
+        server's guard stops a UR's program over the dashboard: a worker that crashed, e.g.
+        in ur_rtde, made nothing safe in its ``finally:``)."""
+        if self._stopping or self._died_reported or self._on_worker_died is None:
+            return
+        self._died_reported = True
+        reason = f"the controller worker ended unexpectedly (exit code {exitcode})"
+        try:
+            self._on_worker_died(reason)
+        except Exception:
+            _log.exception("on_worker_died failed")
 
     def _record(self, event: WorkerEvent) -> None:
         with self._lock:

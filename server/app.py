@@ -193,6 +193,7 @@ def create_app(settings: Settings) -> FastAPI:
             link = WorkerLink(
                 backends.factory(spec),
                 LinkConfig(ready_timeout_s=settings.worker_ready_timeout_s),
+                on_worker_died=backends.worker_death_guard(spec),
             )
             ready = link.start()
             _log.info("%s", ready.message)

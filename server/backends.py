@@ -32,12 +32,13 @@ from __future__ import annotations
 
 import functools
 import ipaddress
+import logging
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from control.errors import InvalidInput
+from control.errors import CoilPilotError, InvalidInput
 from control.realtime import Preemption, kernel_preemption
 from control.robot.protocol import Robot
 from control.tracker.protocol import Tracker
@@ -46,6 +47,7 @@ from sim.faults import TwinFaults, install, with_faults
 from sim.twin import GuidedTracker, Twin, TwinParams
 from sim.ur_emulator.server import EmulatorConfig
 
+_log = logging.getLogger(__name__)
 _HOST = re.compile(r"^[A-Za-z0-9](?:[A-Za-z0-9.\-]{0,251}[A-Za-z0-9])?$")
 
 ROBOT_FORMS = "auto, ur-emulator, ur-emulator:<127.x.y.z>, twin or ur:<host>"
@@ -290,6 +292,28 @@ def emulator_config(spec: BackendSpec) -> EmulatorConfig | None:
     if spec.robot.kind != "ur-emulator":
         return None
     return EmulatorConfig(host=spec.robot.host or EMULATOR_HOST, twin=spec.twin)
+
+
+def stop_program_on_worker_death(host: str, reason: str) -> None:
+    """The worker died: stop the UR's program over the dashboard (control.robot.ur
+    .dashboard_stop) and log what the UR said; never raises."""
+    from control.robot.ur import dashboard_stop  # noqa: PLC0415 (only for a UR)
+
+    try:
+        reply = dashboard_stop(host)
+    except CoilPilotError as exc:
+        _log.error("%s; the UR program could not be stopped over the dashboard: %s", reason, exc)
+        return
+    _log.error("%s; the UR program was stopped over the dashboard (%s)", reason, reply)
+
+
+def worker_death_guard(spec: BackendSpec) -> Callable[[str], None] | None:
+    """What the server does when the worker dies unexpectedly: with a UR or the emulator,
+    :func:`stop_program_on_worker_death` on its address; with the twin nothing (the twin
+    dies with the worker)."""
+    if spec.robot.kind in ("ur", "ur-emulator") and spec.robot.host:
+        return functools.partial(stop_program_on_worker_death, spec.robot.host)
+    return None
 
 
 def factory(spec: BackendSpec) -> BackendFactory:

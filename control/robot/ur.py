@@ -99,7 +99,8 @@ SERVO_LOOKAHEAD_RANGE_S = (0.03, 0.2)
 """ur_rtde's range for the servo lookahead time [s]."""
 SERVO_GAIN_RANGE = (100.0, 2000.0)
 """ur_rtde's range for the servo gain."""
-UR_PORTS = ((29999, "dashboard"), (30004, "RTDE"), (30003, "script"))
+DASHBOARD_PORT = 29999
+UR_PORTS = ((DASHBOARD_PORT, "dashboard"), (30004, "RTDE"), (30003, "script"))
 """The controller ports RTDEControlInterface opens (UR-RTDE.md), probed before connecting."""
 KEEPER_KICKS_PER_WATCHDOG_PERIOD = 4
 """The watchdog keeper kicks this many times per watchdog period (module docstring)."""
@@ -1324,3 +1325,26 @@ def _vector6(value: FloatArray, name: str) -> list[float]:
 
 def _acceleration(value: float, name: str) -> float:
     return as_float(value, name, low=0.0, high=MAX_TOOL_ACCELERATION, low_open=True)
+
+
+def dashboard_stop(host: str, timeout_s: float = 2.0) -> str:
+    """Stop the UR's running program over its dashboard server (port 29999, a connection of
+    its own, independent of RTDE and of ur_rtde): the UR brakes the arm. Used when the
+    controller worker is gone and nothing else may stop a program (a crashed worker's
+    ``finally:`` never ran, and ur_rtde may have uploaded a program without our watchdog).
+
+    Returns:
+        The UR's reply ("Stopped" when it stopped or nothing ran).
+
+    Raises:
+        RobotUnavailable: the dashboard could not be reached or did not answer in time.
+    """
+    timeout = as_float(timeout_s, "timeout_s", low=0.0, low_open=True)
+    try:
+        with socket.create_connection((host, DASHBOARD_PORT), timeout) as conn:
+            reader = conn.makefile("rb")
+            reader.readline()  # the greeting
+            conn.sendall(b"stop\n")
+            return reader.readline().decode("utf-8", "replace").strip()
+    except OSError as exc:
+        raise RobotUnavailable(f"dashboard stop at {host}:{DASHBOARD_PORT} failed: {exc}") from exc

@@ -14,6 +14,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -47,9 +48,17 @@ PARAMS = _contact_params()
 SETUP = twin_setup(PARAMS)
 
 
-def _link(faults: TwinFaults | None = None, **config: object) -> WorkerLink:
+def _link(
+    faults: TwinFaults | None = None,
+    on_worker_died: Callable[[str], None] | None = None,
+    **config: object,
+) -> WorkerLink:
     spec = backends.BackendSpec(twin=PARAMS, faults=faults)
-    return WorkerLink(backends.factory(spec), LinkConfig(**config))  # type: ignore[arg-type]
+    return WorkerLink(
+        backends.factory(spec),
+        LinkConfig(**config),  # type: ignore[arg-type]
+        on_worker_died=on_worker_died,
+    )
 
 
 def _in_contact(link: WorkerLink) -> None:
@@ -225,17 +234,27 @@ def test_a_silent_server_stops_the_robot():
 
 
 def test_a_killed_worker_is_reported_lost_and_refuses_motion():
-    with _link() as link:
+    deaths: list[str] = []
+    with _link(on_worker_died=deaths.append) as link:
         _in_contact(link)
         link.kill()
         deadline = time.monotonic() + 5.0
-        while link.health().alive:
+        while link.health().alive or not deaths:
             assert time.monotonic() < deadline
             time.sleep(0.02)
         with pytest.raises(WorkerUnavailable, match="ended"):
             link.send(session.Stop())
         rows = _rows(link)  # the ring belongs to the server: readable after the crash
         assert len(rows) > 500
+    # the server's guard (a UR's dashboard stop) was called once, naming the exit code -9
+    assert deaths == ["the controller worker ended unexpectedly (exit code -9)"]
+
+
+def test_a_worker_the_server_stops_is_not_a_death():
+    deaths: list[str] = []
+    with _link(on_worker_died=deaths.append) as link:
+        assert link.health().pid is not None
+    assert deaths == []
 
 
 def test_the_worker_stops_the_robot_and_exits_when_the_server_process_dies(tmp_path: Path):

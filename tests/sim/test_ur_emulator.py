@@ -25,7 +25,7 @@ import rtde_receive
 
 from control import frames
 from control.robot.protocol import RuntimeState, SafetyMode
-from control.robot.ur import URConfig, URRobot
+from control.robot.ur import RobotUnavailable, URConfig, URRobot, dashboard_stop
 from sim.ur_emulator import script
 
 HOST, OTHER_HOST = "127.0.0.2", "127.0.0.3"
@@ -300,6 +300,17 @@ def test_stop_script_ends_the_program(control: Any, receive: Any) -> None:
     control.stopScript()
     wait_for(lambda: receive.getRuntimeState() == RuntimeState.STOPPED, "runtime STOPPED")
     assert not control.isProgramRunning()
+
+
+def test_a_dashboard_stop_ends_the_program_without_ur_rtde(control: Any, receive: Any) -> None:
+    """What the server does when the worker died (server.backends.worker_death_guard): the
+    UR's dashboard, its own connection, stops the program that ur_rtde started."""
+    assert control.isProgramRunning()
+    assert dashboard_stop(HOST) == "Stopped"
+    wait_for(lambda: receive.getRuntimeState() == RuntimeState.STOPPED, "runtime STOPPED")
+    assert not control.isProgramRunning()
+    with pytest.raises(RobotUnavailable, match=r"dashboard stop at 127\.0\.0\.9:29999 failed"):
+        dashboard_stop("127.0.0.9", timeout_s=0.5)  # nothing serves there
 
 
 def test_set_tcp_accepts_the_twins_tcp_and_set_payload_is_acknowledged(control: Any) -> None:
