@@ -445,6 +445,33 @@ class ConsoleClient:
             f"(state {state!r}{beat})"
         )
 
+    def start_session(
+        self, subject_code: str = "BENCH-1", landmarks: Mapping[str, npt.ArrayLike] | None = None
+    ) -> int:
+        """Subject, calibration, registration (the twin's true landmarks by default), F3,
+        session, lock, plan and confirm: the approach starts; the session id. The lock is
+        kept (heartbeat thread running) until :meth:`close` or :meth:`stop_heartbeat`."""
+        subject_id = self.create_subject(subject_code)
+        calibration_id = self.single_sample_calibration()
+        registration_id = self.register(
+            subject_id, twin_landmarks() if landmarks is None else landmarks
+        )
+        target_id = self.target_f3(registration_id)
+        session_id = self.create_session(subject_id, calibration_id, registration_id, target_id)
+        self.take_lock()
+        self.confirm(session_id, self.plan(session_id))
+        return session_id
+
+    def wait_outcome(self, session_id: int, timeout_s: float = 15.0) -> str | None:
+        """Poll until the ended session has its outcome stored; the outcome (None if not in
+        ``timeout_s``)."""
+        deadline = time.monotonic() + timeout_s
+        while (outcome := self.session(session_id)["outcome"]) is None:
+            if time.monotonic() > deadline:
+                return None
+            time.sleep(0.1)
+        return str(outcome)
+
     def drive_to_contact(
         self,
         subject_code: str = "BENCH-1",
@@ -458,15 +485,7 @@ class ConsoleClient:
         Raises:
             ConsoleError: a step failed, or the session ended in another state.
         """
-        subject_id = self.create_subject(subject_code)
-        calibration_id = self.single_sample_calibration()
-        registration_id = self.register(
-            subject_id, twin_landmarks() if landmarks is None else landmarks
-        )
-        target_id = self.target_f3(registration_id)
-        session_id = self.create_session(subject_id, calibration_id, registration_id, target_id)
-        self.take_lock()
-        self.confirm(session_id, self.plan(session_id))
+        session_id = self.start_session(subject_code, landmarks)
         state = self.wait_state(session_id, {"in_contact", "fault", "done"}, timeout_s)
         if state != "in_contact":
             history = self.session(session_id).get("state_history") or [{}]

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.console import ConsoleClient, ConsoleProcess, twin_landmarks, wait_process_gone
+from bench.console import ConsoleClient, ConsoleProcess, wait_process_gone
 from bench.faults import Row
 from server.db.engine import make_engine
 
@@ -150,9 +150,7 @@ def _database_locked(data_dir: Path) -> Row:
         recorder = console.health()["recorder"]
         operator.call("finish", "POST", f"/api/v1/sessions/{session_id}/finish")
         final = operator.wait_state(session_id, {"done", "fault"}, 30.0)
-        deadline = time.monotonic() + 15.0
-        while operator.session(session_id)["outcome"] is None and time.monotonic() < deadline:
-            time.sleep(0.1)
+        operator.wait_outcome(session_id)
     missing, stored, _, max_fc = _stored(data_dir, session_id, onset)
     reaction = (
         f"{'lock held' if locked else 'the lock was never taken'} {LOCK_S:g} s; session "
@@ -170,13 +168,7 @@ def _browser_gone(data_dir: Path) -> Row:
     console = ConsoleProcess(data_dir, admin_password=ADMIN_PASSWORD)
     with console, ConsoleClient(console.url) as operator:
         operator.login("admin", ADMIN_PASSWORD)
-        subject = operator.create_subject("FAULT-BROWSER")
-        calibration = operator.single_sample_calibration()
-        registration = operator.register(subject, twin_landmarks())
-        target = operator.target_f3(registration)
-        sid = operator.create_session(subject, calibration, registration, target)
-        operator.take_lock()
-        operator.confirm(sid, operator.plan(sid))
+        sid = operator.start_session("FAULT-BROWSER")
         operator.stop_heartbeat()
         silent_at = time.monotonic()
         held_after: float | None = None
@@ -191,9 +183,7 @@ def _browser_gone(data_dir: Path) -> Row:
             time.sleep(0.02)
         operator.take_lock()  # back, to end the session
         operator.call("abort", "POST", f"/api/v1/sessions/{sid}/abort", json={})
-        deadline = time.monotonic() + 15.0
-        while operator.session(sid)["outcome"] is None and time.monotonic() < deadline:
-            time.sleep(0.1)
+        operator.wait_outcome(sid)
     missing, _, _, max_fc = _stored(data_dir, sid, silent_at)
     reaction = (
         f"held {held_after:.2f} s after the last heartbeat"

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from bench.console import ConsoleClient, ConsoleError, ConsoleProcess, twin_landmarks
+from bench.console import ConsoleClient, ConsoleError, ConsoleProcess
 
 ADMIN_PASSWORD = "the unwatched console's admin"
 
@@ -23,13 +23,7 @@ def test_an_approach_no_console_watches_is_held_and_resumes_with_a_fresh_heartbe
     try:
         with ConsoleClient(console.url) as operator:
             operator.login("admin", ADMIN_PASSWORD)
-            subject = operator.create_subject("S-UNWATCHED")
-            calibration = operator.single_sample_calibration()
-            registration = operator.register(subject, twin_landmarks())
-            target = operator.target_f3(registration)
-            sid = operator.create_session(subject, calibration, registration, target)
-            operator.take_lock()
-            operator.confirm(sid, operator.plan(sid))
+            sid = operator.start_session("S-UNWATCHED")
             operator.stop_heartbeat()  # the browser went away
             # The stored state follows the worker's asynchronously: it may still read "idle"
             # or "target_set" for a moment after the confirmation.
