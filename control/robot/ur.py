@@ -836,9 +836,12 @@ class URRobot:
             self._link_was_down = True
         elif running and self._link_was_down and not self._settings_confirmed:
             running = self._stop_unconfirmed_program(control)
-        if not (connected and running):
+        status = RobotStatus(runtime, safety, running, connected, float(cast(float, timestamp)))
+        if not (connected and running) or status.protective_stopped or status.emergency_stopped:
+            # A stop the UR made ends our program's settings too (the recovery re-uploads):
+            # seen here before the program itself reads as stopped, it already gates motion.
             self._settings_confirmed = False
-        return RobotStatus(runtime, safety, running, connected, float(cast(float, timestamp)))
+        return status
 
     def _stop_unconfirmed_program(self, control: ControlInterface) -> bool:
         """The link is back and a program runs that our settings were never applied to:
