@@ -725,6 +725,20 @@ def test_no_events_while_nothing_changes():
     assert robot.poll_events() == ()
 
 
+@pytest.mark.parametrize("mode", [SafetyMode.PROTECTIVE_STOP, SafetyMode.ROBOT_EMERGENCY_STOP])
+def test_a_stop_seen_before_the_program_reads_stopped_already_refuses_motion(mode):
+    robot, rig = connected()
+    rig.receive.returns["getSafetyMode"] = int(mode)  # the program still reads as running
+    assert robot.status().program_running and not robot.status().can_move
+    mark = rig.mark()
+    assert not robot.speed_l(np.zeros(6), 1.0, 0.0)
+    assert "speedL" not in rig.names(mark)  # refused here, never sent to ur_rtde
+    rig.receive.returns["getSafetyMode"] = int(SafetyMode.NORMAL)
+    assert not robot.speed_l(np.zeros(6), 1.0, 0.0)  # cleared, still: reupload first
+    assert robot.reupload_script()
+    assert robot.speed_l(np.zeros(6), 1.0, 0.0)
+
+
 def test_protective_stop_and_its_release_are_events_with_the_values():
     robot, rig = connected()
     rig.receive.returns["getSafetyMode"] = int(SafetyMode.PROTECTIVE_STOP)
