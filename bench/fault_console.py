@@ -36,13 +36,13 @@ import numpy as np
 
 from bench.console import ConsoleClient, ConsoleProcess, wait_process_gone
 from bench.faults import Row
+from control.robot.protocol import CONTROL_PERIOD_S
 from server.db.engine import make_engine
 
 ADMIN_PASSWORD = "the fault bench's admin password"
 WORKER_GONE_WITHIN_S = 20.0
 """The orphaned worker stops the robot at 1 s without a server heartbeat and ends at 10 s."""
 LOCK_S = 3.0
-PERIOD_S = 0.002
 
 
 @dataclass(frozen=True)
@@ -97,7 +97,7 @@ def _server_kill(data_dir: Path) -> Row:
     finally:
         console.kill()
     missing, _, last, max_fc = _stored(data_dir, session_id, killed_at)
-    tail = max(0, round((killed_at - last) / PERIOD_S) - 1) if math.isfinite(last) else 0
+    tail = max(0, round((killed_at - last) / CONTROL_PERIOD_S) - 1) if math.isfinite(last) else 0
     interrupted = row["outcome"] == "interrupted"
     reaction = (
         f"orphaned worker {'ended' if took is not None else 'still running'}"
