@@ -26,6 +26,7 @@ from control.controller import (
     start,
     step,
 )
+from control.errors import CoilPilotError
 from control.execute import send_all
 from control.robot.protocol import Robot
 from control.tracker.protocol import Tracker
@@ -44,11 +45,15 @@ class RunResult:
         state: the controller's last state (its ``cause`` says why a FAULT happened).
         cycles: control cycles run.
         refused: the ur_rtde call the robot refused, if that ended the run.
+        unusable: why a cycle's readings could not be used (not finite: a real UR's RTDE
+            data gone stale or the link lost reads NaN), if that ended the run; no command
+            went out in that cycle.
     """
 
     state: ControllerState
     cycles: int
     refused: str | None = None
+    unusable: str | None = None
 
 
 def run(
@@ -64,7 +69,8 @@ def run(
     begin: Callable[[Setup, ControllerParams, Measurement], ControllerState] = start,
 ) -> RunResult:
     """Plan from the robot's pose and run the controller until ``duration_s`` of robot time,
-    a DONE/FAULT phase, ``stop_when(step)``, or a refused command.
+    a DONE/FAULT phase, ``stop_when(step)``, a refused command, or readings that cannot be
+    used (:attr:`RunResult.unusable`; the worker halts on them the same way).
 
     Args:
         robot, tracker: the hardware (or the twin) behind their Protocols.
@@ -91,7 +97,11 @@ def run(
             t = robot.init_period()
             if t - t0 > duration_s:
                 return RunResult(state, cycles)
-            result = step(setup, params, state, read(robot, tracker, t))
+            try:
+                measurement = read(robot, tracker, t)
+            except CoilPilotError as exc:
+                return RunResult(state, cycles, unusable=str(exc))
+            result = step(setup, params, state, measurement)
             state = result.state
             cycles += 1
             refused = send_all(robot, result.commands)

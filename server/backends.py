@@ -53,18 +53,6 @@ _HOST = re.compile(r"^[A-Za-z0-9](?:[A-Za-z0-9.\-]{0,251}[A-Za-z0-9])?$")
 ROBOT_FORMS = "auto, ur-emulator, ur-emulator:<127.x.y.z>, twin or ur:<host>"
 EMULATOR_HOST = "127.0.0.2"
 """The loopback address the UR emulator serves by default (its ports are UR's, fixed)."""
-EMULATOR_WATCHDOG_HZ = 10.0
-"""The RTDE watchdog against the emulator: SAFETY.md's minimum (10 Hz: 100 ms without a
-command stops the program) instead of URConfig's 50 Hz. The emulator shares this machine's
-cores with the console, the worker and often a test suite; at 50 Hz a 20 ms stall of the
-worker process (its start-up, a loaded CI machine) stopped the program, which on a UR
-controller with its own cores would not happen."""
-EMULATOR_STALE_AFTER_S = 0.25
-"""RTDE data older than this marks the link down against the emulator (URConfig's 50 ms for a
-UR). The emulator is a Python process that a loaded machine deschedules for 100-200 ms at a
-time (its "fell behind" warnings); at 50 ms URRobot saw the link down, stopped kicking the
-watchdog by design, and the emulator's watchdog then stopped the program. The worker's own
-checks (loop overrun, stale tracking) are unchanged."""
 TRACKER_FORMS = "twin, openigtlink:<host>:<port> or ndi:<host>"
 
 
@@ -232,15 +220,11 @@ def build(spec: BackendSpec) -> tuple[Robot, Tracker]:
         robot: Robot = twin.robot
     else:  # a UR or the UR emulator: the same code path
         from control.robot.ur import URConfig, URRobot  # noqa: PLC0415 (only for ur_rtde)
+        from sim.ur_emulator.client import client_config  # noqa: PLC0415
 
-        config = URConfig(host=spec.robot.host or "")
-        if spec.robot.kind == "ur-emulator":
-            config = replace(
-                config,
-                watchdog_min_frequency_hz=EMULATOR_WATCHDOG_HZ,
-                stale_after_s=EMULATOR_STALE_AFTER_S,
-            )
-        robot = URRobot.open(config)
+        host = spec.robot.host or ""
+        emulated = spec.robot.kind == "ur-emulator"
+        robot = URRobot.open(client_config(host) if emulated else URConfig(host=host))
     try:
         return robot, _tracker(spec, twin)
     except BaseException:

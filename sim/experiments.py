@@ -641,6 +641,8 @@ def _finish(
     record.end = result.state.cause or result.state.phase.value
     if result.refused is not None:
         record.end = f"robot refused {result.refused}: {twin.robot.last_error}"
+    if result.unusable is not None:
+        record.end = f"robot readings unusable ({result.unusable}): {twin.robot.last_error}"
     return record
 
 

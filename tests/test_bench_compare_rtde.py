@@ -99,9 +99,12 @@ def test_a_short_run_through_ur_rtde_is_reported_with_its_end_and_comparison(
         verdicts = report["completed"]["verdicts"]
         assert set(compare_rtde.TOLERANCE) < set(verdicts)
         assert isinstance(verdicts["all_within"], bool)
-    else:  # only the machine's loop-overrun stop may cut it short (docs/ur-emulator.md)
+    else:  # only this machine's scheduling may cut it short (docs/ur-emulator.md): the
+        # loop-overrun stop, or RTDE data that went stale (a reader thread descheduled > 50 ms)
         assert report["completed"] is None
-        assert {trip["kind"] for trip in run["safety_trips"]} == {"loop_overrun"}, run
+        trips = {trip["kind"] for trip in run["safety_trips"]}
+        stale = run["end"].startswith("robot readings unusable") and "no new data" in run["end"]
+        assert trips == {"loop_overrun"} or (stale and not trips), run
     if run["force_control_s"] > 0:
         assert 0 < run["prefix"]["window_s"] <= run["force_control_s"] + 0.01
         assert run["prefix"]["e_max_diff_mm"] >= run["prefix"]["e_mean_diff_mm"] >= 0

@@ -38,12 +38,13 @@ import numpy as np
 from control import frames
 from control.arrays import Transform, Vec3
 from control.errors import InvalidInput
-from control.robot.ur import URConfig, URRobot
+from control.robot.ur import URRobot
 from control.tracker.openigtlink import OpenIGTLinkConfig, OpenIGTLinkTracker
 from control.tracker.protocol import ToolStatus, Tracker, TrackerFrame
 from sim import experiments as ex
 from sim.twin import StageProfile, Twin, TwinParams
 from sim.ur_emulator import igtl
+from sim.ur_emulator.client import client_config
 from sim.ur_emulator.process import EmulatorProcess
 from sim.ur_emulator.server import EmulatorConfig
 
@@ -52,11 +53,6 @@ _log = logging.getLogger(__name__)
 DEFAULT_HOST = "127.0.0.10"
 """Loopback address of ``experiment run --via-rtde``'s emulator (the emulator test suites
 bind 127.0.0.2-.7, their unreachable-host test uses .9)."""
-WATCHDOG_HZ = 10.0
-"""[Hz] the RTDE watchdog of the run: SAFETY.md's lowest allowed rate (100 ms of silence
-stops the program). The console's worker uses URConfig's 50 Hz; on this loaded 2-core
-machine a Python cycle stalls longer than 20 ms now and then (docs/worker.md), which would end
-an experiment with a watchdog stop that says nothing about the controller."""
 ASSUMED_FIT_ERROR_M = 1e-4
 """[m] marker fit error reported for every OpenIGTLink pose (the protocol carries none)."""
 REALTIME_PRIORITY = 10
@@ -214,7 +210,7 @@ def rtde_rig(
         stack.callback(truth.close)
         _wait_frame(tracker, "tracker frame with the coil and head visible", _visible)
         _wait_frame(truth, "truth frame", _visible)
-        robot = EmulatedURRobot(URConfig(host=host, watchdog_min_frequency_hz=WATCHDOG_HZ))
+        robot = EmulatedURRobot(client_config(host))
         stack.callback(robot.close)
         robot.connect()
         time.sleep(SETTLE_S)

@@ -113,3 +113,48 @@ def test_the_robot_is_left_safe_after_the_run(twin_run):
     twin, _, _, _ = twin_run
     assert not twin.robot.in_force_mode
     assert np.linalg.norm(twin.robot.tcp_speed()[:3]) < 1e-3
+
+
+class _GoesStale:
+    """The twin's robot whose TCP pose reads NaN from cycle ``after`` on (a real UR's RTDE
+    data gone stale reads so through URRobot); every other call goes to the twin's robot."""
+
+    def __init__(self, robot: Robot, after: int) -> None:
+        self._robot, self._after, self.periods, self.sent_after_stale = robot, after, 0, []
+
+    def __getattr__(self, name: str):
+        attribute = getattr(self._robot, name)
+        if name in ("speed_l", "force_mode", "move_l", "servo_l") and self.periods > self._after:
+            self.sent_after_stale.append(name)
+        return attribute
+
+    def init_period(self) -> float:
+        self.periods += 1
+        return self._robot.init_period()
+
+    def tcp_pose(self) -> np.ndarray:
+        if self.periods > self._after:
+            return np.full(6, np.nan)
+        return self._robot.tcp_pose()
+
+
+def test_readings_that_go_unusable_mid_run_end_it_named_with_no_command_and_the_robot_safe():
+    twin = Twin()
+    twin.run_periods(20)
+    robot = _GoesStale(twin.robot, after=1500)  # 3 s into the approach, the arm moving
+    speeds: list[float] = []
+    result = loop.run(
+        robot,
+        twin.tracker,
+        ground_truth_setup(twin),
+        ctl.ControllerParams(),
+        duration_s=10.0,
+        on_step=lambda t, s: speeds.append(float(np.linalg.norm(twin.robot.tcp_speed()[:3]))),
+    )
+    assert result.unusable is not None and "tcp_pose must be finite" in result.unusable
+    assert result.refused is None
+    assert result.cycles == 1499  # the cycle whose readings were NaN stepped nothing
+    assert result.state.phase is ctl.Phase.APPROACH
+    assert robot.sent_after_stale == []
+    assert speeds[-1] > 0.02  # moving at the last good cycle
+    assert np.linalg.norm(twin.robot.tcp_speed()[:3]) < 1e-3  # the finally: stop (blocking)
