@@ -4,11 +4,13 @@ in :mod:`bench.faults`): ``coilpilot serve`` on the twin in its own process
 database read afterwards to count what was stored.
 
 * ``server killed with SIGKILL mid-session``: in contact, the server process is killed. The
-  orphaned worker must stop the robot (1 s without the server's heartbeat) and end; the
-  console started again must show the session interrupted with its telemetry gap-free.
-  ``time_to_safe_s`` is the time until the orphaned worker has ended (it stops the robot
-  first); ``samples_lost`` counts the cycles between the last stored row and the kill: the
-  recorder's not yet written tail dies with the server (a known loss, stated in the row).
+  orphaned worker must stop the robot (1 s without the server's heartbeat), end, and leave
+  its ring's rows behind (control.tail); the console started again must show the session
+  interrupted with its telemetry gap-free through the kill (the recorder's unwritten tail
+  recovered from the orphan's file, server.tail_recovery). ``time_to_safe_s`` is the time
+  until the orphaned worker has ended (it stops the robot first); ``samples_lost`` counts
+  the rows missing inside the stored range plus the cycles between the last stored row and
+  the kill (none when the tail was recovered).
 * ``database locked by another process for 3 s``: in contact, another process holds SQLite's
   write lock (``BEGIN EXCLUSIVE``); the session must go on and, once it is finished, every row
   be stored.
@@ -99,11 +101,15 @@ def _server_kill(data_dir: Path) -> Row:
     missing, _, last, max_fc = _stored(data_dir, session_id, killed_at)
     tail = max(0, round((killed_at - last) / CONTROL_PERIOD_S) - 1) if math.isfinite(last) else 0
     interrupted = row["outcome"] == "interrupted"
+    stored_to = (
+        f"stored to {last - killed_at:.2f} s after the kill (the orphan's tail recovered)"
+        if last >= killed_at
+        else f"the last {killed_at - last:.2f} s before the kill never written"
+    )
     reaction = (
         f"orphaned worker {'ended' if took is not None else 'still running'}"
         f"{f' after {took:.1f} s' if took is not None else ''}; restarted: session "
-        f"{row['outcome']}; {missing} rows missing inside the stored range, the last "
-        f"{killed_at - last:.2f} s before the kill never written (the recorder's buffer)"
+        f"{row['outcome']}; {missing} rows missing inside the stored range, {stored_to}"
     )
     return Row(
         case.fault,

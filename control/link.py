@@ -13,7 +13,9 @@ bounded command queue and the event queue, and both heartbeats:
 
 A drain thread moves events from the worker's queue into a bounded deque (read them with
 :meth:`WorkerLink.events_since`) and routes each REPLY to the command that waits for it
-(:meth:`WorkerLink.request`). No FastAPI here: the server's routes call these methods and map
+(:meth:`WorkerLink.request`). With a ``tail_dir`` the link records the worker it starts there
+until it stops it, and an orphaned worker leaves its rows there (:mod:`control.tail`). No
+FastAPI here: the server's routes call these methods and map
 :class:`WorkerBusy` to 503 and :class:`WorkerUnavailable` to 503 with its message.
 """
 
@@ -29,8 +31,10 @@ from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from multiprocessing.context import SpawnProcess
+from pathlib import Path
 from typing import Any
 
+from control import tail
 from control.errors import CoilPilotError, InvalidInput
 from control.ipc import Command, Envelope, EventKind, Shutdown, WorkerEvent
 from control.telemetry import RingRead, TelemetryRing
@@ -65,6 +69,9 @@ class LinkConfig:
             lost.
         ready_timeout_s: how long :meth:`WorkerLink.start` waits for READY [s] (building the
             twin or connecting to a UR takes a few seconds).
+        tail_dir: where the worker is recorded while it runs and writes its ring's rows if
+            it is orphaned (:mod:`control.tail`; the server: ``<data dir>/worker-tails``), or
+            None: an orphan's unrecorded rows are lost with the server.
     """
 
     worker: WorkerConfig = field(default_factory=WorkerConfig)
@@ -74,6 +81,7 @@ class LinkConfig:
     beat_interval_s: float = 0.1
     worker_timeout_s: float = 1.0
     ready_timeout_s: float = 60.0
+    tail_dir: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -145,6 +153,9 @@ class WorkerLink:
             raise WorkerUnavailable("the worker was already started; stop() it first")
         config = self.config
         self.ring = TelemetryRing.create(config.ring_capacity)
+        tail_file = None
+        if config.tail_dir is not None:
+            tail_file = str(tail.tail_path(config.tail_dir, self.ring.name))
         self._commands = self._ctx.Queue(config.command_queue_size)
         self._events = self._ctx.Queue()
         self._server_beat = self._ctx.Value("d", time.monotonic(), lock=False)
@@ -159,11 +170,14 @@ class WorkerLink:
                 self._events,
                 self._server_beat,
                 self._worker_beat,
+                tail_file,
             ),
             name="coilpilot-worker",
             daemon=True,
         )
         self._process.start()
+        if config.tail_dir is not None and self._process.pid is not None:
+            tail.record_worker(config.tail_dir, self.ring.name, self._process.pid)
         for target, name in ((self._beat, "heartbeat"), (self._drain, "events")):
             thread = threading.Thread(target=target, name=f"coilpilot-link-{name}", daemon=True)
             thread.start()
@@ -212,6 +226,8 @@ class WorkerLink:
                 channel.join_thread()
         code = process.exitcode
         self._process = None
+        if self.config.tail_dir is not None and self.ring is not None:
+            tail.forget_worker(self.config.tail_dir, self.ring.name)
         return code
 
     def close(self) -> None:

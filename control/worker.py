@@ -4,7 +4,8 @@ Started by :class:`control.link.WorkerLink` with the ``spawn`` start method (its
 interpreter and GIL). :func:`worker_main` builds the robot and tracker from a picklable
 factory, sends READY, and runs :class:`Worker` until a Shutdown, a lost server or an error;
 whatever ends it, the robot is made safe in ``finally:`` (force mode left, arm decelerated)
-and the backends are closed.
+and the backends are closed. A worker that ends because its server is gone then writes its
+ring's rows to a tail file for the next start (:mod:`control.tail`).
 
 One cycle (:meth:`Worker.cycle`), on the robot's period clock (``init_period``/``wait_period``:
 monotonic on the UR, simulated on the twin, which paces it to the wall clock):
@@ -37,13 +38,14 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
 from control import calibration_run as calrun
 from control import controller as ctl
-from control import session
+from control import session, tail
 from control.arrays import FloatArray, float_field
 from control.commands import ForceMode
 from control.errors import CoilPilotError, InvalidInput
@@ -211,6 +213,7 @@ class Worker:
         self._server_beat, self._worker_beat = server_beat, worker_beat
         self.cycles = 0
         self.running = True
+        self.orphaned = False  # the loop ended because the server is gone (ORPHAN_AFTER_S)
         self._t = 0.0
         self.session = session.new_session(0.0, config.session)
         self._setup: ctl.Setup | None = None
@@ -635,6 +638,7 @@ class Worker:
         if age > ORPHAN_AFTER_S:
             self._halt(f"server gone for {age:.0f} s: worker ending", robot=False)
             self.running = False
+            self.orphaned = True
             raise _Stopping
         if self._server_lost:
             return
@@ -902,8 +906,10 @@ def worker_main(
     events: _Queue,
     server_beat: _Beat,
     worker_beat: _Beat,
+    tail_file: str | None = None,
 ) -> None:
-    """The worker process's entry point (module docstring)."""
+    """The worker process's entry point (module docstring); ``tail_file``: where it writes
+    its ring's rows if it ends orphaned (:mod:`control.tail`), None: nowhere."""
     ring = TelemetryRing.attach(ring_name)
     robot: Robot | None = None
     tracker: Tracker | None = None
@@ -970,8 +976,21 @@ def worker_main(
         if tracker is not None:
             _close(tracker.close, "tracker")
         deadline.cancel()
+        if worker is not None and worker.orphaned and tail_file is not None:
+            _leave_tail(ring, tail_file)
         report(EventKind.EXIT, "worker stopped; robot made safe")
         ring.close()
+
+
+def _leave_tail(ring: TelemetryRing, path: str) -> None:
+    """Write the ring's rows for the next server start (the robot is safe by now); a failure
+    is logged, never raised: the process is on its way out."""
+    try:
+        rows = tail.write_tail(ring, Path(path))
+    except OSError:
+        _log.exception("the orphaned worker could not write its telemetry tail to %s", path)
+    else:
+        _log.warning("orphaned: %d telemetry rows written to %s for the next start", rows, path)
 
 
 def _realtime(priority: int | None) -> str:

@@ -5,8 +5,10 @@ creates the data directory, starts the worker (``control.link.WorkerLink`` with 
 the settings name) and, on shutdown, stops it (the robot made safe by the worker). Routes are
 thin and reach the robot only through the link (``app.state.link``).
 
-On start the lifespan migrates the database, marks sessions a dead server left running as
-interrupted, and creates the first administrator if there is no user. It then starts the
+On start the lifespan migrates the database, waits for a worker a dead server left running
+(it must not drive the robot next to the new one), marks the sessions that server left
+running as interrupted, stores the telemetry its orphaned worker left (server.tail_recovery),
+and creates the first administrator if there is no user. It then starts the
 live broadcaster (server.live) and the 3D view (server.scene, viser on 127.0.0.1, moved at
 30 Hz), and on shutdown stops everything in reverse order.
 
@@ -40,7 +42,7 @@ from sqlmodel import Session, col, select
 from control.errors import CoilPilotError, InvalidInput
 from control.link import CommandRefused, LinkConfig, WorkerBusy, WorkerLink, WorkerUnavailable
 from control.session import IllegalTransition
-from server import backends, installation
+from server import backends, installation, tail_recovery
 from server.api import admin, calibrations, navigation, review, sessions, subjects
 from server.api.auth import include_auth_routes
 from server.auth import ensure_admin, principal_for
@@ -169,6 +171,8 @@ def create_app(settings: Settings) -> FastAPI:
         engine = make_engine(url)
         app.state.engine = engine
         given = settings.admin_password.get_secret_value() if settings.admin_password else None
+        tail_dir = settings.resolved_data_dir / tail_recovery.TAIL_DIR_NAME
+        tail_recovery.wait_for_orphans(tail_dir)  # never two workers on one robot
         interrupted = mark_interrupted(engine)
         if interrupted:
             _log.warning(
@@ -176,6 +180,7 @@ def create_app(settings: Settings) -> FastAPI:
                 "interrupted (their telemetry up to the stop is kept)",
                 ", ".join(str(i) for i in interrupted),
             )
+        tail_recovery.recover_tails(engine, tail_dir)
         generated = ensure_admin(engine, given)
         if generated is not None:
             _log.warning(
@@ -192,7 +197,7 @@ def create_app(settings: Settings) -> FastAPI:
         try:
             link = WorkerLink(
                 backends.factory(spec),
-                LinkConfig(ready_timeout_s=settings.worker_ready_timeout_s),
+                LinkConfig(ready_timeout_s=settings.worker_ready_timeout_s, tail_dir=tail_dir),
                 on_worker_died=backends.worker_death_guard(spec),
             )
             ready = link.start()

@@ -377,6 +377,9 @@ class TreatmentRunner:
                 treatment = self._treatment(db, treatment_id)
                 if first is not None and treatment.first_seq is None:
                     treatment.first_seq = first
+                    treatment.telemetry_ring = (
+                        None if self._link.ring is None else self._link.ring.name
+                    )
                 if treatment.started_at is None:
                     treatment.started_at = utc_now()
                 db.add(treatment)

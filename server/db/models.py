@@ -291,6 +291,9 @@ class TreatmentSession(SQLModel, table=True):
         first_seq / last_seq: the first and last telemetry sequence numbers that belong to
             it (set when recording begins / ends); :func:`server.db.telemetry.sequence_gaps`
             checks the stored rows against them.
+        telemetry_ring: the worker's telemetry ring those numbers count on (its shared-memory
+            name, one per server run): an orphaned worker's tail file carries it
+            (server.tail_recovery).
     """
 
     __tablename__ = "treatment_sessions"
@@ -312,6 +315,7 @@ class TreatmentSession(SQLModel, table=True):
     interrupted: bool = False
     first_seq: int | None = Field(default=None, sa_type=BigInteger)
     last_seq: int | None = Field(default=None, sa_type=BigInteger)
+    telemetry_ring: str | None = Field(default=None, sa_type=String(64))
 
 
 class EventLog(SQLModel, table=True):

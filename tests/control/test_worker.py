@@ -23,7 +23,7 @@ import pytest
 
 from bench.session import prepare_and_plan, twin_setup
 from control import controller as ctl
-from control import ipc, session
+from control import ipc, session, tail
 from control.link import CommandRefused, LinkConfig, WorkerBusy, WorkerLink, WorkerUnavailable
 from control.telemetry import Flag
 from control.worker import PHASE_CODES, SESSION_STATE_CODES
@@ -258,20 +258,21 @@ def test_a_worker_the_server_stops_is_not_a_death():
 
 
 def test_the_worker_stops_the_robot_and_exits_when_the_server_process_dies(tmp_path: Path):
-    """A server SIGKILLed mid-session: its orphaned worker stops the robot (heartbeat) and
-    ends by itself."""
+    """A server SIGKILLed mid-session: its orphaned worker stops the robot (heartbeat), ends
+    by itself, and leaves its ring's rows in the tail directory (control.tail)."""
     script = tmp_path / "dying_console.py"
     script.write_text(
         textwrap.dedent(
             f"""
             import sys, time
+            from pathlib import Path
             sys.path.insert(0, {str(Path(__file__).parent)!r})
             import test_worker as t
             if __name__ == "__main__":
-                link = t._link()
+                link = t._link(tail_dir=Path({str(tmp_path / "tails")!r}), ring_capacity=20000)
                 link.start()
                 t._in_contact(link)
-                print(link.health().pid, flush=True)
+                print(link.health().pid, link.ring.name, flush=True)
                 time.sleep(60)
             """
         )
@@ -281,13 +282,26 @@ def test_the_worker_stops_the_robot_and_exits_when_the_server_process_dies(tmp_p
     )
     try:
         assert server.stdout is not None
-        worker_pid = int(server.stdout.readline())
+        pid, ring = server.stdout.readline().split()
+        worker_pid = int(pid)
+        (record,) = tail.worker_records(tmp_path / "tails")
+        assert (record.pid, record.ring) == (worker_pid, ring) and record.running()
         server.kill()
         server.wait(5)
         deadline = time.monotonic() + 30.0
         while _alive(worker_pid):
             assert time.monotonic() < deadline, "the orphaned worker did not exit"
             time.sleep(0.1)
+        rows = tail.read_tail(tail.tail_path(tmp_path / "tails", ring))
+        # What the ring held (at most its 20 000 rows): force control, the server's heartbeat
+        # lost, the robot stopped, and the 10 s until the worker ended; in order, no gap.
+        assert np.all(np.diff(rows["seq"]) == 1)
+        assert len(rows) == min(20000, int(rows["seq"][-1]) + 1)
+        flags = rows["flags"]
+        alive, force = flags & Flag.SERVER_ALIVE.value != 0, flags & Flag.FORCE_MODE.value != 0
+        assert (alive & force).any() and not alive[-1] and not force[-1]
+        lost_at = float(rows["mono_s"][np.flatnonzero(alive)[-1]])
+        assert rows["mono_s"][-1] - lost_at > 9.0  # it ran on, robot stopped, until it ended
     finally:
         server.kill()
         server.wait(5)
