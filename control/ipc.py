@@ -255,6 +255,7 @@ def session_summary(s: session.Session) -> dict[str, Any]:
         "starts_in_contact": s.starts_in_contact,
         "confirmed_by": s.confirmed_by,
         "held_from": None if s.held_from is None else s.held_from.value,
+        "held_because": s.held_because,
         "cause": s.cause,
         "missing": sorted(p.value for p in s.missing),
         "allowed": sorted(kind.__name__ for kind in session.allowed(s) if kind in OPERATOR_EVENTS),

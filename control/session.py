@@ -332,7 +332,18 @@ class Confirm(Event):
 
 @dataclass(frozen=True)
 class Hold(Event):
-    """Pause in place (in contact: keep adhesion toward the last target)."""
+    """Pause in place (in contact: keep adhesion toward the last target).
+
+    Attributes:
+        reason: why, when it is not the operator's own command (the server holds an
+            approach whose console went silent); kept as :attr:`Session.held_because`.
+    """
+
+    reason: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.reason is not None:
+            _check_text(self.reason, "Hold.reason")
 
 
 @dataclass(frozen=True)
@@ -574,6 +585,7 @@ class Session:
         starts_in_contact: the plan begins at phase 4 (PlanReady).
         confirmed_by: who confirmed the plan being run (set from APPROACHING on).
         held_from: in HOLD, the state paused (APPROACHING, ZEROING or IN_CONTACT).
+        held_because: in HOLD, the reason the Hold gave (None: the operator's own hold).
         cause: in FAULT, why; in RETRACTING, the fault that caused the retract (the retract
             then ends in FAULT), None for a retract the operator asked for.
         history: the last ``params.history_limit`` transitions, oldest first.
@@ -590,6 +602,7 @@ class Session:
     starts_in_contact: bool = False
     confirmed_by: str | None = None
     held_from: SessionState | None = None
+    held_because: str | None = None
     cause: str | None = None
     history: tuple[Transition, ...] = ()
 
@@ -659,6 +672,10 @@ def _inconsistency(s: Session) -> str:
         return "held_from is APPROACHING, ZEROING or IN_CONTACT in HOLD, else None"
     if s.state is not _S.HOLD and s.held_from is not None:
         return "held_from is set only in HOLD"
+    if s.held_because is not None:
+        if s.state is not _S.HOLD:
+            return "held_because is set only in HOLD"
+        _check_text(s.held_because, "Session.held_because")
     if s.state is _S.FAULT and s.cause is None:
         return "FAULT needs a cause"
     if s.cause is not None:
@@ -803,7 +820,16 @@ def _joined(first: str | None, then: str) -> str:
 
 
 def _next(s: Session, event: Event) -> Session:
-    """The record after an allowed event (history and clock are :func:`_apply`'s)."""
+    """The record after an allowed event (history and clock are :func:`_apply`'s); a hold's
+    reason stays while the session stays held and ends with the hold."""
+    if s.held_because is None:
+        return _transition(s, event)
+    nxt = _transition(replace(s, held_because=None), event)
+    return replace(nxt, held_because=s.held_because) if nxt.state is _S.HOLD else nxt
+
+
+def _transition(s: Session, event: Event) -> Session:
+    """:func:`_next` for a record without a hold reason."""
     if type(event) in STOP_EVENTS:
         return _halt(s, event)
     cal, reg, tgt = s.calibration_id, s.registration_id, s.target_id
@@ -821,8 +847,8 @@ def _next(s: Session, event: Event) -> Session:
         case Confirm(user=user):
             first = _S.ZEROING if s.starts_in_contact else _S.APPROACHING
             return replace(s, state=first, confirmed_by=user)
-        case Hold():
-            return replace(s, state=_S.HOLD, held_from=s.state)
+        case Hold(reason=reason):
+            return replace(s, state=_S.HOLD, held_from=s.state, held_because=reason)
         case Resume() if s.held_from is not None:
             return replace(s, state=s.held_from, held_from=None)
         case Retract() | Finish():

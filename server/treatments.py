@@ -485,7 +485,7 @@ class TreatmentRunner:
             if treatment_id is None:
                 return
             try:
-                self._link.request(sm.Hold())
+                self._link.request(sm.Hold(reason=f"no console watches: {why}"))
             except CoilPilotError as exc:  # the state moved on meanwhile (contact, a trip)
                 _log.warning("could not hold the unwatched approach: %s", exc)
                 return
@@ -521,15 +521,15 @@ class TreatmentRunner:
             return None
         state = str(event.data.get("state", ""))
         treatment.state = state
-        treatment.state_history = [
-            *treatment.state_history,
-            {
-                "t_utc": datetime.now(UTC).isoformat(),
-                "t_s": event.t_s,
-                "state": state,
-                "cause": event.data.get("cause"),
-            },
-        ]
+        entry = {
+            "t_utc": datetime.now(UTC).isoformat(),
+            "t_s": event.t_s,
+            "state": state,
+            "cause": event.data.get("cause"),
+        }
+        if event.data.get("held_because"):
+            entry["held_because"] = event.data["held_because"]
+        treatment.state_history = [*treatment.state_history, entry]
         db.add(treatment)
         if state == sm.SessionState.DONE.value and self._recording:
             cause = event.data.get("cause")

@@ -10,6 +10,7 @@ from __future__ import annotations
 import itertools
 import pickle
 from collections.abc import Callable
+from dataclasses import replace
 
 import pytest
 from hypothesis import given, settings
@@ -408,6 +409,28 @@ def test_hold_then_resume_returns_to_the_state_paused(name):
     assert (held.state, held.held_from) == (S.HOLD, s.state)
     resumed = run([Resume()], held)
     assert (resumed.state, resumed.held_from) == (s.state, None)
+
+
+def test_a_holds_reason_is_kept_while_held_and_ends_with_the_hold():
+    why = "no console watches: the console of op went silent"
+    held = run([Hold(reason=why)], SESSIONS["approaching"])
+    assert (held.state, held.held_because) == (S.HOLD, why)
+    assert run([ContactDetected()], held).held_because == why  # still held, still why
+    for ending in ([Resume()], [Retract()], [Stop()], [HoldTimedOut(61.0)]):
+        after = run(ending, held)
+        assert after.state is not S.HOLD and after.held_because is None, ending
+    assert run([Hold()], SESSIONS["in contact"]).held_because is None  # the operator's own
+
+
+@pytest.mark.parametrize("reason", ["", "   ", 3])
+def test_a_hold_reason_must_be_words(reason):
+    with pytest.raises(InvalidInput, match=r"Hold\.reason must be a non-empty string"):
+        Hold(reason=reason)
+
+
+def test_a_held_because_outside_hold_is_refused():
+    with pytest.raises(InvalidInput, match="held_because is set only in HOLD"):
+        replace(SESSIONS["approaching"], held_because="why")
 
 
 def test_controller_progress_during_a_hold_moves_the_state_held():

@@ -41,6 +41,12 @@ def test_an_approach_no_console_watches_is_held_and_resumes_with_a_fresh_heartbe
             events = operator.call("events", "GET", f"/api/v1/sessions/{sid}/events")
             held = [e for e in events if e["kind"] == "session.held_unwatched"]
             assert len(held) == 1 and "went silent" in held[0]["payload"]["reason"], held
+            # The operator is told why: the worker's session and the stored history say so.
+            worker = operator.call("control", "GET", "/api/v1/control")["worker_session"]
+            assert worker["state"] == "hold", worker
+            assert worker["held_because"].startswith("no console watches: the console of")
+            (entry,) = [h for h in row["state_history"] if h["state"] == "hold"]
+            assert entry["held_because"] == worker["held_because"], entry
             with pytest.raises(ConsoleError, match="heartbeat"):
                 operator.call("resume", "POST", f"/api/v1/sessions/{sid}/resume")
             operator.take_lock()  # the console is back: its heartbeat runs again

@@ -37,6 +37,30 @@ def _next(page: Page, key: str) -> None:
     expect(page.locator(f'.steps li[data-step="{key}"]')).to_have_class(re.compile(r"\bcurrent\b"))
 
 
+def _wait_for_contact(page: Page, resumes: int = 2) -> None:
+    """Wait for ``in_contact``. An approach held because the console went silent (its
+    heartbeat over 1 s old on the server: seen in CI, with Chromium, the console, the worker
+    and the test sharing 2 cores) is resumed as an operator would, after the page has said
+    why, up to ``resumes`` times; any other end fails."""
+    state = page.get_by_test_id("session-state")
+    deadline = time.monotonic() + CONTACT_TIMEOUT_MS / 1000
+    while True:
+        expect(state).to_have_text(
+            re.compile(r"^(in_contact|hold|retracting|fault|done)$"),
+            timeout=max(1, round((deadline - time.monotonic()) * 1000)),
+        )
+        seen = state.inner_text()
+        if seen == "in_contact":
+            return
+        assert seen == "hold" and resumes > 0, f"the approach ended in {seen}, not in contact"
+        expect(page.get_by_test_id("held-because")).to_contain_text("went silent")
+        resume = page.locator('[data-command="Resume"]')
+        expect(resume).to_be_enabled()
+        resume.click()
+        expect(state).not_to_have_text("hold")
+        resumes -= 1
+
+
 def _scrub(page: Page, fraction: float) -> None:
     page.get_by_test_id("scrubber").evaluate(
         """(el, f) => {
@@ -232,9 +256,7 @@ def test_a_session_from_subject_to_contact_stop_review_and_csv_export(
 
     # live: contact, then the plotted values change
     expect(page.locator('.steps li[data-step="live"]')).to_have_class(re.compile(r"\bcurrent\b"))
-    expect(page.get_by_test_id("session-state")).to_have_text(
-        "in_contact", timeout=CONTACT_TIMEOUT_MS
-    )
+    _wait_for_contact(page)
     indicator = page.locator('#safetybar .indicator[data-flag="IN_CONTACT"]')
     expect(indicator).to_have_attribute("data-on", "true")
     force = page.locator('[data-live="force_meas_n"]')

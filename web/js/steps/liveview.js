@@ -106,6 +106,7 @@ export const liveStep = {
         h("strong", { "data-testid": "session-state" }, state),
         ` ${STATE_WORDS[state] || ""}`,
         worker && worker.cause ? ` (${worker.cause})` : "",
+        worker && worker.held_because ? h("span", { "data-testid": "held-because" }, ` (held: ${worker.held_because}; Resume once it is watched again)`) : "",
         s.ended_at ? [" ", badge(`ended: ${s.outcome}`, s.outcome === "completed" ? "ok" : "warn", { "data-testid": "session-outcome" })] : "");
       fill(after, s.ended_at ? [
         h("a", { href: `#/review/${id}`, class: "button", "data-testid": "open-review" }, "Open in review"),
