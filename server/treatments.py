@@ -493,8 +493,12 @@ class TreatmentRunner:
             self._log("session.held_unwatched", {"reason": why}, None, treatment_id)
 
     def _follow(self) -> None:
-        events, self._event_seq = self._link.events_since(self._event_seq)
+        """Log the worker's new events in one transaction; the position moves on only once
+        it is committed, so a failed write (the database locked or its disk full) is
+        retried with the same events on the next pump cycle instead of losing them."""
+        events, next_seq = self._link.events_since(self._event_seq)
         if not events:
+            self._event_seq = next_seq
             return
         with self._mutex:
             done: tuple[int, str, str] | None = None
@@ -502,6 +506,7 @@ class TreatmentRunner:
                 for _, event in events:
                     done = self._record(db, event) or done
                 db.commit()
+            self._event_seq = next_seq
             if done is not None:
                 self._close(*done[:2], None, done[2])
 
