@@ -36,6 +36,7 @@ from control.arrays import Vec3, as_vec3, float_field
 from control.errors import InvalidInput
 from control.tracker.protocol import Tracker, TrackerFrame
 from sim.polaris import Window
+from sim.ramp import ramp_fraction
 from sim.twin import Twin, TwinParams
 
 
@@ -55,10 +56,7 @@ class StageShift:
 
     def __call__(self, t: float) -> Vec3:
         """The stage offset (3,) [m] at simulated time ``t`` [s]."""
-        if t < self.at_s:
-            return np.zeros(3)
-        fraction = 1.0 if self.duration_s == 0.0 else min((t - self.at_s) / self.duration_s, 1.0)
-        return fraction * np.array(self.offset)
+        return ramp_fraction(t, self.at_s, self.duration_s) * np.array(self.offset)
 
 
 @dataclass(frozen=True)

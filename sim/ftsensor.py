@@ -45,6 +45,7 @@ import numpy as np
 
 from control.arrays import FloatArray, Matrix3, Vec3, as_float, as_vec3, float_field
 from control.errors import InvalidInput
+from sim.ramp import ramp_fraction
 
 _NOISE_BLOCK = 512
 """Samples of noise drawn at once (the sequence does not depend on the block size)."""
@@ -235,9 +236,8 @@ class WristFTSensor:
         )
         if self._injected is not None:
             start, duration, (ix, iy, iz) = self._injected
-            if t_s >= start:
-                k = 1.0 if duration == 0.0 else min((t_s - start) / duration, 1.0)
-                fx, fy, fz = fx + k * ix, fy + k * iy, fz + k * iz
+            k = ramp_fraction(t_s, start, duration)
+            fx, fy, fz = fx + k * ix, fy + k * iy, fz + k * iz
         self._sensor[:] = (fx, fy, fz, tx, ty, tz)
         rx, ry, rz = self._lever
         # Steps 4-5: torque about the TCP, τ − r × f, then both rows into base axes.
