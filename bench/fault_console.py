@@ -14,6 +14,14 @@ database read afterwards to count what was stored.
 * ``database locked by another process for 3 s``: in contact, another process holds SQLite's
   write lock (``BEGIN EXCLUSIVE``); the session must go on and, once it is finished, every row
   be stored.
+* ``disk full for the database``: the data directory is a small filesystem of its own (a
+  tmpfs of :data:`SMALL_FS_BYTES`, mounted for the row: needs root, else the row says "not
+  injected"). In contact, SQLite's write-ahead log is checkpointed and truncated by another
+  connection (so that the next writes need new space), and the filesystem is then filled to
+  its last byte for :data:`FULL_S`; the session must go on, the recorder keep the rows and
+  retry, and, once the filler is gone and the session finished, every row be stored (the
+  event log's retry: tests/server/test_treatment_events.py). ``time_to_safe_s`` is 0 (nothing to make safe: the robot never depends on the
+  database).
 * ``browser disconnect during the approach``: the operator's console stops its heartbeat
   right after confirming the plan; the approach must be held (heartbeat older than 1 s).
   ``time_to_safe_s`` is wall time from the last heartbeat to the stored ``hold`` state.
@@ -24,13 +32,16 @@ was stored after it).
 
 from __future__ import annotations
 
+import errno
 import math
+import sqlite3
 import subprocess
 import sys
 import tempfile
 import textwrap
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import closing, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -45,6 +56,11 @@ ADMIN_PASSWORD = "the fault bench's admin password"
 WORKER_GONE_WITHIN_S = 20.0
 """The orphaned worker stops the robot at 1 s without a server heartbeat and ends at 10 s."""
 LOCK_S = 3.0
+FULL_S = 3.0
+"""[s] how long the data directory's filesystem stays full."""
+SMALL_FS_BYTES = 64 << 20
+"""The data directory's filesystem for the disk-full row (a tmpfs): the console's database
+of one short session fits with room to spare, so that the filler, not the session, fills it."""
 
 
 @dataclass(frozen=True)
@@ -80,7 +96,7 @@ def _stored(data_dir: Path, session_id: int, after_mono_s: float) -> tuple[int, 
 
 
 def _server_kill(data_dir: Path) -> Row:
-    case = CASES[0]
+    case = _case(_server_kill)
     console = ConsoleProcess(data_dir, admin_password=ADMIN_PASSWORD)
     console.start()
     try:
@@ -136,7 +152,7 @@ _HOLDER = textwrap.dedent(
 
 
 def _database_locked(data_dir: Path) -> Row:
-    case = CASES[1]
+    case = _case(_database_locked)
     console = ConsoleProcess(data_dir, admin_password=ADMIN_PASSWORD)
     with console, ConsoleClient(console.url) as operator:
         operator.login("admin", ADMIN_PASSWORD)
@@ -169,8 +185,95 @@ def _database_locked(data_dir: Path) -> Row:
     return Row(case.fault, case.expected, reaction, 0.0, max_fc, lost, ok and lost == 0, final)
 
 
+@contextmanager
+def _small_filesystem(path: Path, size: int) -> Iterator[str | None]:
+    """Mount a tmpfs of ``size`` bytes at ``path`` for the block; yields None, or why it could
+    not be mounted (it needs root)."""
+    path.mkdir(parents=True, exist_ok=True)
+    mount = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size},mode=0700", "tmpfs", str(path)],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    if mount.returncode != 0:
+        yield f"mount -t tmpfs failed ({mount.stderr.strip() or mount.returncode})"
+        return
+    try:
+        yield None
+    finally:
+        subprocess.run(["umount", "-l", str(path)], capture_output=True, check=False)
+
+
+def _fill(directory: Path) -> tuple[Path, int]:
+    """Write a filler file in ``directory`` until its filesystem has no byte left; returns
+    the file and the bytes written."""
+    filler, written = directory / "filler", 0
+    with open(filler, "wb", buffering=0) as out:
+        for block in (1 << 20, 1 << 12, 1):
+            chunk = bytes(block)
+            try:
+                while True:
+                    written += out.write(chunk)
+            except OSError as exc:
+                if exc.errno != errno.ENOSPC:
+                    raise
+    return filler, written
+
+
+def _truncate_wal(database: Path) -> tuple[int, int, int]:
+    """Checkpoint the database and truncate its write-ahead log from another connection (it
+    waits for the console's writers); SQLite's ``(busy, log pages, checkpointed)``."""
+    with closing(sqlite3.connect(database, timeout=30)) as db:
+        busy, log, done = db.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()
+    return int(busy), int(log), int(done)
+
+
+def _disk_full(data_dir: Path) -> Row:
+    case = _case(_disk_full)
+    with _small_filesystem(data_dir, SMALL_FS_BYTES) as refused:
+        if refused is not None:
+            reaction = f"not injected: the data directory needs a small filesystem; {refused}"
+            return Row(case.fault, case.expected, reaction, None, math.nan, 0, False, "n/a",
+                       injected=False)  # fmt: skip
+        console = ConsoleProcess(
+            data_dir, admin_password=ADMIN_PASSWORD, log_dir=data_dir.parent / "logs"
+        )
+        with console, ConsoleClient(console.url) as operator:
+            operator.login("admin", ADMIN_PASSWORD)
+            session_id = operator.drive_to_contact()
+            time.sleep(1.0)
+            before = console.health()["recorder"]["write_errors"]
+            onset = time.monotonic()
+            busy, _, _ = _truncate_wal(data_dir / "coilpilot.db")
+            filler, filled = _fill(data_dir)
+            time.sleep(FULL_S)
+            state = operator.session(session_id)["state"]
+            failed = console.health()["recorder"]["write_errors"] - before
+            filler.unlink()
+            time.sleep(1.5)  # the recorder's retry and its latency bound
+            recorder = console.health()["recorder"]
+            operator.call("finish", "POST", f"/api/v1/sessions/{session_id}/finish")
+            final = operator.wait_state(session_id, {"done", "fault"}, 30.0)
+            operator.wait_outcome(session_id)
+        missing, stored, _, max_fc = _stored(data_dir, session_id, onset)
+    injected = failed > 0
+    reaction = (
+        f"filesystem full {FULL_S:g} s ({filled / 2**20:.1f} MiB filler, WAL truncated"
+        f"{'' if busy == 0 else ' (checkpoint busy)'}); session {state} during it, then "
+        f"{final}; recorder: {failed} failed writes retried, {recorder['rows_lost']} lost; "
+        f"{stored} rows stored, {missing} missing"
+    )
+    if not injected:
+        reaction = f"not injected: no write failed while the filesystem was full; {reaction}"
+    ok = injected and state == "in_contact" and final == "done" and missing == 0
+    lost = missing + int(recorder["rows_lost"])
+    return Row(case.fault, case.expected, reaction, 0.0, max_fc, lost, ok and lost == 0, final,
+               injected=injected)  # fmt: skip
+
+
 def _browser_gone(data_dir: Path) -> Row:
-    case = CASES[2]
+    case = _case(_browser_gone)
     console = ConsoleProcess(data_dir, admin_password=ADMIN_PASSWORD)
     with console, ConsoleClient(console.url) as operator:
         operator.login("admin", ADMIN_PASSWORD)
@@ -221,11 +324,22 @@ CASES: tuple[ConsoleCase, ...] = (
         _database_locked,
     ),
     ConsoleCase(
+        "disk full for the database",
+        "the session goes on; the recorder keeps the rows and retries; once there is space "
+        "again every row is stored",
+        _disk_full,
+    ),
+    ConsoleCase(
         "browser disconnect during the approach",
         "the approach is held (heartbeat older than 1 s); resume needs a fresh heartbeat",
         _browser_gone,
     ),
 )
+
+
+def _case(run: Callable[[Path], Row]) -> ConsoleCase:
+    """The case whose row ``run`` measures."""
+    return next(case for case in CASES if case.run is run)
 
 
 def run_case(case: ConsoleCase) -> Row:

@@ -37,6 +37,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from sqlalchemy import Engine
+from sqlalchemy.exc import OperationalError
 from sqlmodel import Session, col, select
 
 from control.errors import CoilPilotError, InvalidInput
@@ -273,6 +274,17 @@ def create_app(settings: Settings) -> FastAPI:
     @app.exception_handler(CoilPilotError)
     async def _coilpilot_error(request: Request, exc: CoilPilotError) -> JSONResponse:
         return JSONResponse({"detail": str(exc)}, status_code=_status_of(exc))
+
+    @app.exception_handler(OperationalError)
+    async def _database_error(request: Request, exc: OperationalError) -> JSONResponse:
+        _log.error("%s %s: the database refused: %s", request.method, request.url.path, exc.orig)
+        detail = (
+            f"the console's database refused this request ({exc.orig}): what it was to store "
+            "is not stored (a command already sent to the robot stays sent: the live state "
+            "shows it); try again once the database can be written (a full disk, or a lock "
+            "held by another program)"
+        )
+        return JSONResponse({"detail": detail}, status_code=503)
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:

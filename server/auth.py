@@ -15,6 +15,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 import secrets
 import threading
@@ -27,13 +28,22 @@ from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, status
 from sqlalchemy import Engine
+from sqlalchemy.exc import OperationalError
 from sqlmodel import Session, select
 
 from control.errors import InvalidInput
+from server.db.engine import quick
 from server.db.events import append_event
 from server.db.models import ApiToken, Role, User, utc_now
 from server.security import hash_password, new_token, token_digest, verify_password
 
+_log = logging.getLogger("uvicorn.error")
+
+LAST_USED_RESOLUTION = timedelta(minutes=1)
+"""A token's ``last_used_at`` is stored at most this often: every request authenticates (the
+lock holder's heartbeat three times a second), and a write per request would contend with the
+recorder; and a failure to store it (the database locked or its disk full) never refuses the
+request, so that STOP and the heartbeat work while the database cannot be written."""
 LOGIN_TOKEN_LIFETIME = timedelta(hours=12)
 """A login token's life: one working day; the browser logs in again after it."""
 
@@ -126,8 +136,11 @@ def principal_for(engine: Engine, secret: str) -> Principal | None:
 
 
 def authenticate(engine: Engine, secret: str) -> Principal | str:
-    """The caller a bearer token belongs to, or why it is refused (in words, for the 401)."""
-    with Session(engine) as db:
+    """The caller a bearer token belongs to, or why it is refused (in words, for the 401).
+
+    Never waits behind a writer (:func:`server.db.engine.quick`): STOP and the heartbeat
+    authenticate while another program holds the database's write lock."""
+    with Session(quick(engine)) as db:
         row = db.exec(select(ApiToken).where(ApiToken.token_hash == token_digest(secret))).first()
         if row is None:
             return "this token is not known to the console"
@@ -145,10 +158,17 @@ def authenticate(engine: Engine, secret: str) -> Principal | str:
             return "this token's user does not exist"
         if user.disabled:
             return f"user {user.name} is disabled (an administrator can enable them)"
-        row.last_used_at = now
-        db.add(row)
-        db.commit()
-        return Principal(user.id, user.name, Role(user.role))
+        principal = Principal(user.id, user.name, Role(user.role))
+        last = row.last_used_at
+        if last is None or now - last >= LAST_USED_RESOLUTION:
+            row.last_used_at = now
+            db.add(row)
+            try:
+                db.commit()
+            except OperationalError as exc:  # the database locked or its disk full
+                db.rollback()
+                _log.warning("token %s: last use not stored (%s)", row.prefix, exc.orig)
+        return principal
 
 
 def _bearer(request: Request) -> str | None:

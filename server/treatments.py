@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import Engine
+from sqlalchemy.exc import SQLAlchemyError
 from sqlmodel import Session
 
 from control import controller as ctl
@@ -412,7 +413,10 @@ class TreatmentRunner:
     def stop_robot(self, who: Principal) -> dict[str, Any]:
         """Stop, whatever is active (a stop is never refused while the worker runs)."""
         reply = self._link.request(sm.Stop())
-        self._log("robot.stop_requested", {"user": who.name}, who, self.active)
+        try:
+            self._log("robot.stop_requested", {"user": who.name}, who, self.active)
+        except SQLAlchemyError as exc:  # the robot is stopped: that must not read as failed
+            _log.error("STOP by %s done, but not written to the event log: %s", who.name, exc)
         return dict(reply.data.get("session", {}))
 
     def abort(self, treatment_id: int, who: Principal, reason: str) -> dict[str, Any]:

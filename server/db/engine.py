@@ -7,7 +7,8 @@ SQLite transaction starts with ``BEGIN IMMEDIATE``: it takes the database's sing
 when it begins, so two writers queue on the busy timeout instead of one of them failing with
 "database is locked" when it upgrades a read to a write (which is what the event log's hash
 chain and the recorder need). Readers still read while the writer writes; only transactions
-queue. PostgreSQL connects through psycopg 3 (``postgresql+psycopg://``).
+queue. :func:`quick` gives the exception: a deferred transaction with a short busy timeout, for
+reads that must not wait behind a writer (authentication). PostgreSQL connects through psycopg 3 (``postgresql+psycopg://``).
 
 JSON columns are written with ``allow_nan=False`` on both: SQLite would store ``NaN``, which
 PostgreSQL's JSON type refuses; both refuse it alike.
@@ -41,6 +42,8 @@ MIGRATIONS_DIR = Path(__file__).resolve().parents[2] / "migrations"
 
 SQLITE_BUSY_TIMEOUT_MS = 10_000
 """How long a SQLite transaction waits for the write lock before failing [ms]."""
+QUICK_BUSY_TIMEOUT_MS = 50
+"""How long a :func:`quick` transaction waits for the write lock, once it wants to write."""
 
 SQLITE_DRIVERS = frozenset({"sqlite", "sqlite+pysqlite"})
 POSTGRESQL_DRIVERS = frozenset({"postgresql+psycopg"})
@@ -111,8 +114,22 @@ def _sqlite_connect(dbapi_connection: Any, _record: Any, *, wal: bool) -> None:
         cursor.close()
 
 
+def quick(engine: Engine) -> Engine:
+    """``engine`` for a read that must never wait behind a writer, with at most a best-effort
+    write (authentication: every request, STOP and the heartbeat too, must work while another
+    program holds the database's write lock). On SQLite its transactions begin deferred (a
+    WAL reader never waits) and wait :data:`QUICK_BUSY_TIMEOUT_MS` for the write lock if they
+    write, then fail with "database is locked"; on PostgreSQL it changes nothing."""
+    return engine.execution_options(coilpilot_quick=True)
+
+
 def _sqlite_begin(connection: Connection) -> None:
-    connection.exec_driver_sql("BEGIN IMMEDIATE")
+    if connection.get_execution_options().get("coilpilot_quick"):
+        connection.exec_driver_sql(f"PRAGMA busy_timeout = {QUICK_BUSY_TIMEOUT_MS}")
+        connection.exec_driver_sql("BEGIN")
+    else:
+        connection.exec_driver_sql(f"PRAGMA busy_timeout = {SQLITE_BUSY_TIMEOUT_MS}")
+        connection.exec_driver_sql("BEGIN IMMEDIATE")
 
 
 def migrate(url: str) -> None:
