@@ -47,7 +47,8 @@ def test_every_case_of_the_issue_is_in_the_suite_once() -> None:
     assert len(names) == len(set(names)) >= 17
     for needed in ("coil marker occluded 0.2 s", "head drift 1.5 mm/s for 60 s",
                    "robot protective stop", "head jump 15 mm (stage)",
-                   "F/T bias drift 3 N over 10 s (reads less push)"):  # fmt: skip
+                   "F/T bias drift 3 N over 10 s (reads less push)",
+                   "disk full for the database"):  # fmt: skip
         assert needed in names
 
 
