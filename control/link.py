@@ -177,7 +177,15 @@ class WorkerLink:
         )
         self._process.start()
         if config.tail_dir is not None and self._process.pid is not None:
-            tail.record_worker(config.tail_dir, self.ring.name, self._process.pid)
+            try:
+                tail.record_worker(config.tail_dir, self.ring.name, self._process.pid)
+            except OSError as exc:  # a full disk must not keep the console from starting
+                _log.warning(
+                    "worker not recorded in %s (%s): if the server dies, the orphan's rows it "
+                    "leaves are not recovered by a waiting start",
+                    config.tail_dir,
+                    exc,
+                )
         for target, name in ((self._beat, "heartbeat"), (self._drain, "events")):
             thread = threading.Thread(target=target, name=f"coilpilot-link-{name}", daemon=True)
             thread.start()
@@ -227,7 +235,10 @@ class WorkerLink:
         code = process.exitcode
         self._process = None
         if self.config.tail_dir is not None and self.ring is not None:
-            tail.forget_worker(self.config.tail_dir, self.ring.name)
+            try:
+                tail.forget_worker(self.config.tail_dir, self.ring.name)
+            except OSError as exc:
+                _log.warning("worker record in %s not removed: %s", self.config.tail_dir, exc)
         return code
 
     def close(self) -> None:

@@ -106,19 +106,30 @@ def worker_records(directory: Path) -> list[WorkerRecord]:
     Raises:
         InvalidInput: a record that is not one (the message names the file).
     """
-    records = []
-    for path in sorted(Path(directory).glob(f"*{WORKER_SUFFIX}")):
-        try:
-            data = json.loads(path.read_text())
-            ring, pid, ticks = data["ring"], data["pid"], data["start_ticks"]
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise InvalidInput(f"{path} is not a worker record: {exc}") from None
-        if not isinstance(ring, str) or isinstance(pid, bool) or not isinstance(pid, int):
-            raise InvalidInput(f"{path} is not a worker record: ring {ring!r}, pid {pid!r}")
-        if ticks is not None and (isinstance(ticks, bool) or not isinstance(ticks, int)):
-            raise InvalidInput(f"{path} is not a worker record: start_ticks {ticks!r}")
-        records.append(WorkerRecord(ring, pid, ticks, path))
-    return records
+    return [read_worker_record(path) for path in record_paths(directory)]
+
+
+def record_paths(directory: Path) -> list[Path]:
+    """The worker record files in ``directory``, sorted (none when it does not exist)."""
+    return sorted(Path(directory).glob(f"*{WORKER_SUFFIX}"))
+
+
+def read_worker_record(path: Path) -> WorkerRecord:
+    """One worker record file.
+
+    Raises:
+        InvalidInput: it is not one (the message names the file and what is wrong).
+    """
+    try:
+        data = json.loads(Path(path).read_text())
+        ring, pid, ticks = data["ring"], data["pid"], data["start_ticks"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise InvalidInput(f"{path} is not a worker record: {exc}") from None
+    if not isinstance(ring, str) or isinstance(pid, bool) or not isinstance(pid, int):
+        raise InvalidInput(f"{path} is not a worker record: ring {ring!r}, pid {pid!r}")
+    if ticks is not None and (isinstance(ticks, bool) or not isinstance(ticks, int)):
+        raise InvalidInput(f"{path} is not a worker record: start_ticks {ticks!r}")
+    return WorkerRecord(ring, pid, ticks, Path(path))
 
 
 def live_orphans(directory: Path) -> list[WorkerRecord]:

@@ -71,14 +71,19 @@ class Recovered:
 def wait_for_orphans(directory: Path, timeout_s: float = ORPHAN_WAIT_S) -> list[str]:
     """Wait for the recorded workers that still run (module docstring, step 1); returns what
     happened to each, in words (logged too). Records of workers that ended without a tail
-    are removed.
-
-    Raises:
-        InvalidInput: a worker record that is not one (it is left in place).
+    are removed; a record that cannot be read is kept as ``*.bad`` and the start goes on.
     """
     messages = []
     deadline = time.monotonic() + timeout_s
-    for record in tail.live_orphans(directory):
+    records = []
+    for path in tail.record_paths(directory):
+        try:
+            records.append(tail.read_worker_record(path))
+        except CoilPilotError as exc:  # kept aside, never deleted, and the start goes on
+            path.replace(path.with_name(f"{path.name}.bad"))
+            messages.append(f"{exc} (kept as {path.name}.bad)")
+            _log.error("%s", messages[-1])
+    for record in (r for r in records if r.running()):
         _log.warning(
             "the worker %d of the last run (ring %s) still runs: waiting up to %.0f s for it "
             "to stop the robot and end",
@@ -89,14 +94,23 @@ def wait_for_orphans(directory: Path, timeout_s: float = ORPHAN_WAIT_S) -> list[
         while record.running() and time.monotonic() < deadline:
             time.sleep(0.1)
         if record.running():
-            os.kill(record.pid, signal.SIGKILL)
-            message = f"the orphaned worker {record.pid} outlived {timeout_s:.0f} s: killed"
+            try:
+                os.kill(record.pid, signal.SIGKILL)
+            except ProcessLookupError:  # it ended just now
+                message = f"the orphaned worker {record.pid} ended"
+            except PermissionError as exc:
+                message = (
+                    f"the orphaned worker {record.pid} outlived {timeout_s:.0f} s and could "
+                    f"not be killed ({exc}): stop it by hand before moving the robot"
+                )
+            else:
+                message = f"the orphaned worker {record.pid} outlived {timeout_s:.0f} s: killed"
             _log.error("%s", message)
         else:
             message = f"the orphaned worker {record.pid} ended"
             _log.info("%s", message)
         messages.append(message)
-    for record in tail.worker_records(directory):
+    for record in records:
         if not record.running() and not tail.tail_path(directory, record.ring).exists():
             record.path.unlink(missing_ok=True)
     return messages

@@ -181,3 +181,10 @@ def test_the_record_of_a_worker_that_left_a_tail_stays_until_the_tail_is_taken(e
     assert len(tail.worker_records(tmp_path)) == 1
     tail_recovery.recover_tails(engine, tmp_path)
     assert list(tmp_path.glob("*.*")) == []
+
+
+def test_a_worker_record_that_cannot_be_read_is_kept_aside_and_the_start_goes_on(tmp_path):
+    (tmp_path / f"psm_x{tail.WORKER_SUFFIX}").write_text("not json")
+    (message,) = tail_recovery.wait_for_orphans(tmp_path, timeout_s=1.0)
+    assert "is not a worker record" in message and "kept as" in message
+    assert [p.name for p in tmp_path.glob("*.*")] == [f"psm_x{tail.WORKER_SUFFIX}.bad"]
