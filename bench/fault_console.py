@@ -20,8 +20,8 @@ database read afterwards to count what was stored.
   connection (so that the next writes need new space), and the filesystem is then filled to
   its last byte for :data:`FULL_S`; the session must go on, the recorder keep the rows and
   retry, and, once the filler is gone and the session finished, every row be stored (the
-  event log's retry: tests/server/test_treatment_events.py). ``time_to_safe_s`` is 0 (nothing to make safe: the robot never depends on the
-  database).
+  event log's retry: tests/server/test_treatment_events.py). ``time_to_safe_s`` is 0
+  (nothing to make safe: the robot never depends on the database).
 * ``browser disconnect during the approach``: the operator's console stops its heartbeat
   right after confirming the plan; the approach must be held (heartbeat older than 1 s).
   ``time_to_safe_s`` is wall time from the last heartbeat to the stored ``hold`` state.
