@@ -487,6 +487,13 @@ class _WatchdogKeeper:
             _log.error("the watchdog keeper did not stop within %g s", _KEEPER_JOIN_S)
 
 
+REUPLOAD_ATTEMPTS = 2
+"""How often :meth:`URRobot.reupload_script` uploads when the settings are refused right after
+an upload (a program ur_rtde's own background reconnect replaced or stopped)."""
+_UNWATCHED_STOP_WAIT_S = 3.0
+"""[s] the most a re-upload waits for a dashboard stop in progress (its timeout is 2 s)."""
+
+
 class _LinkLost(Exception):
     """Internal: a binding call raised; the link is already marked down."""
 
@@ -505,6 +512,9 @@ class URRobot:
             reconnect) and the owner's first call (module docstring). None (default): on
             with the real ur_rtde, off with injected ``interfaces`` (a recording fake then
             sees only the owner's calls, in order).
+        program_stopper: ``host -> reply``: stops the UR's program independently of
+            ur_rtde, for a program found running without our settings (:meth:`status`);
+            default :func:`dashboard_stop`. Tests pass a recording fake.
     """
 
     def __init__(
@@ -514,6 +524,7 @@ class URRobot:
         interfaces: InterfaceFactory | None = None,
         clock: Callable[[], float] = time.monotonic,
         watchdog_keeper: bool | None = None,
+        program_stopper: Callable[[str], str] | None = None,
     ) -> None:
         if not isinstance(config, URConfig):
             raise InvalidInput(f"config must be a URConfig, got {type(config).__name__}")
@@ -538,6 +549,8 @@ class URRobot:
         self._was_connected = True
         self._use_keeper = interfaces is None if watchdog_keeper is None else watchdog_keeper
         self._keeper: _WatchdogKeeper | None = None
+        self._program_stopper = dashboard_stop if program_stopper is None else program_stopper
+        self._unwatched_stop: threading.Thread | None = None
 
     @classmethod
     def open(
@@ -547,9 +560,16 @@ class URRobot:
         interfaces: InterfaceFactory | None = None,
         clock: Callable[[], float] = time.monotonic,
         watchdog_keeper: bool | None = None,
+        program_stopper: Callable[[str], str] | None = None,
     ) -> URRobot:
         """A connected robot (:meth:`connect` called); usable as ``with URRobot.open(c) as r``."""
-        robot = cls(config, interfaces=interfaces, clock=clock, watchdog_keeper=watchdog_keeper)
+        robot = cls(
+            config,
+            interfaces=interfaces,
+            clock=clock,
+            watchdog_keeper=watchdog_keeper,
+            program_stopper=program_stopper,
+        )
         robot.connect()
         return robot
 
@@ -649,12 +669,23 @@ class URRobot:
             return False
         if self._link_error is not None:
             return self._refuse(call, f"the link is down ({self._link_error}); reconnect()")
+        self._await_unwatched_stop()
         self._link_was_down = False  # the program uploaded now is ours: not to be stopped
-        if not self._check(call, self._invoke(call, control.reuploadScript)):
-            return False
-        self._await_program()
-        self._apply_settings(control, call)
-        return True
+        for attempt in range(1, REUPLOAD_ATTEMPTS + 1):
+            if not self._check(call, self._invoke(call, control.reuploadScript)):
+                return False
+            self._await_program()
+            try:
+                self._apply_settings(control, call)
+            except RobotUnavailable:
+                if attempt == REUPLOAD_ATTEMPTS or self._link_error is not None:
+                    raise
+                # Seen against the emulator after a stall: ur_rtde's own background
+                # reconnect replaced or stopped the program just uploaded.
+                _log.warning("%s: the settings were refused right after it; once more", call)
+            else:
+                return True
+        return False  # not reached: the last attempt returns or raises
 
     def reconnect(self) -> bool:
         """Reconnect whichever interface is disconnected, re-upload the control script when
@@ -689,6 +720,7 @@ class URRobot:
             if not ok:
                 return self._refuse(name, "failed (robot unreachable); the link stays down")
         self._link_error = None
+        self._await_unwatched_stop()
         self._link_was_down = False  # what runs from now on gets our settings next
         self._last_timestamp, self._last_data_s = math.nan, self._clock()
         if not self._program_playing(receive):
@@ -835,7 +867,7 @@ class URRobot:
         if not connected:
             self._link_was_down = True
         elif running and self._link_was_down and not self._settings_confirmed:
-            running = self._stop_unconfirmed_program(control)
+            running = self._stop_unconfirmed_program()
         status = RobotStatus(runtime, safety, running, connected, float(cast(float, timestamp)))
         if not (connected and running) or status.protective_stopped or status.emergency_stopped:
             # A stop the UR made ends our program's settings too (the recovery re-uploads):
@@ -843,19 +875,52 @@ class URRobot:
             self._settings_confirmed = False
         return status
 
-    def _stop_unconfirmed_program(self, control: ControlInterface) -> bool:
+    def _stop_unconfirmed_program(self) -> bool:
         """The link is back and a program runs that our settings were never applied to:
         ur_rtde 1.6.5 reconnects by itself after a drop and uploads its control script
-        again, a program without our RTDE watchdog. Stop it (stopScript); motion needs
-        :meth:`reupload_script` or :meth:`reconnect` anyway. Returns whether it still runs."""
+        again, a program without our RTDE watchdog. Stop it over the UR's dashboard, in a
+        thread of its own: ur_rtde's stopScript blocked for up to 300 s here while it was
+        reconnecting (seen against the emulator), and this runs inside the 500 Hz loop.
+        Motion needs :meth:`reupload_script` or :meth:`reconnect` anyway (both wait for this
+        stop first, so that it never lands on the program they upload). Returns False: the
+        program is being stopped."""
         _log.warning(
             "the link to %s is back with a control script running that our settings "
-            "(watchdog, damping, gain scaling) were not applied to: stopped; "
-            "reupload_script() or reconnect() before motion",
+            "(watchdog, damping, gain scaling) were not applied to: stopping it over the "
+            "dashboard; reupload_script() or reconnect() before motion",
             self._config.host,
         )
-        self._invoke("stopScript", control.stopScript)
+        self._link_was_down = False  # one stop per return of the link
+        if self._unwatched_stop is None or not self._unwatched_stop.is_alive():
+            self._unwatched_stop = threading.Thread(
+                target=self._stop_over_dashboard, name="ur-unwatched-stop", daemon=True
+            )
+            self._unwatched_stop.start()
         return False
+
+    def _stop_over_dashboard(self) -> None:
+        try:
+            reply = self._program_stopper(self._config.host)
+        except Exception as exc:  # a thread of its own: say it, never die silently
+            _log.error(
+                "the unwatched program on %s could not be stopped over the dashboard (%s): it "
+                "runs without our watchdog; stop it on the teach pendant",
+                self._config.host,
+                exc,
+            )
+        else:
+            _log.warning("the unwatched program on %s: dashboard said %r", self._config.host, reply)
+
+    def _await_unwatched_stop(self) -> None:
+        """Let a dashboard stop in progress finish before a program of ours is uploaded."""
+        stop = self._unwatched_stop
+        if stop is not None and stop.is_alive():
+            stop.join(_UNWATCHED_STOP_WAIT_S)
+            if stop.is_alive():
+                _log.error(
+                    "the dashboard stop of the unwatched program did not end within %g s",
+                    _UNWATCHED_STOP_WAIT_S,
+                )
 
     # ------------------------------------------------------------------ realtime commands
 

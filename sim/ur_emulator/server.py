@@ -51,6 +51,9 @@ MAX_LAG_S = 0.1
 """[s] a twin behind the wall clock by up to this runs periods back to back to catch up; by
 more, its clock is re-anchored (a slip, logged). A loaded machine (other processes on the
 cores) delays single periods; catching up keeps the average rate at 500 Hz."""
+DASHBOARD_ACTION_WAIT_S = 2.0
+"""[s] how long a dashboard command with an effect (stop, play, power, unlock) waits for the
+control loop to apply it before the reply goes out anyway (a stalled loop)."""
 EXTENSION_TIMEOUT_S = 10.0
 """[s] how long a ``coilpilot ...`` dashboard command waits for the control loop (which runs
 queued actions between commands: a blocking move finishes first)."""
@@ -447,6 +450,14 @@ class UREmulator:
         self._program_running = False
         self._publish()
 
+    def _dashboard_action_then(
+        self, action: dashboard.DashboardAction, done: threading.Event
+    ) -> None:
+        try:
+            self._dashboard_action(action)
+        finally:
+            done.set()
+
     def _dashboard_action(self, action: dashboard.DashboardAction) -> None:
         actions = dashboard.DashboardAction
         if action in (actions.STOP, actions.PAUSE):
@@ -581,11 +592,17 @@ class UREmulator:
                     conn.sendall((self._run_extension(line) + "\n").encode())
                     continue
                 text, action = dashboard.reply(line, view)
+                if action is not None and action is not dashboard.DashboardAction.CLOSE:
+                    # As on a UR, the reply comes once the action is done ("Stopped" after
+                    # the program stopped): a client's next step must not overtake it.
+                    done = threading.Event()
+                    self._queue(functools.partial(self._dashboard_action_then, action, done))
+                    if not done.wait(DASHBOARD_ACTION_WAIT_S):
+                        _log.warning("dashboard %s: not applied within %g s (loop stalled?)",
+                                     action.value, DASHBOARD_ACTION_WAIT_S)  # fmt: skip
                 conn.sendall((text + "\n").encode())
                 if action is dashboard.DashboardAction.CLOSE:
                     return
-                if action is not None:
-                    self._queue(functools.partial(self._dashboard_action, action))
 
     def _serve_script(self, conn: socket.socket) -> None:
         buffer = ""

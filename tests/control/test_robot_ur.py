@@ -14,6 +14,8 @@ import logging
 import math
 import re
 import socket
+import threading
+import time
 from dataclasses import dataclass, field
 from datetime import timedelta
 
@@ -123,6 +125,19 @@ class Rig:
         self.timestamp[0] += 0.002
         return self.timestamp[0]
 
+    def stop_program(self, host: str) -> str:
+        """The dashboard's ``stop`` (URRobot's program_stopper), recorded in order."""
+        self.calls.append(("dashboard", "stop", (host,)))
+        return "Stopped"
+
+    def dashboard_stops(self, mark: int = 0, wait_s: float = 2.0) -> int:
+        """How many dashboard stops were made since ``mark`` (they run in a thread: waited
+        for up to ``wait_s`` until there is one)."""
+        deadline = time.monotonic() + wait_s
+        while not self.names(mark, "dashboard") and time.monotonic() < deadline:
+            time.sleep(0.005)
+        return len(self.names(mark, "dashboard"))
+
     def factory(self, config: ur.URConfig, flags: int):
         self.flags.append(flags)
         return self.control, self.receive
@@ -143,7 +158,10 @@ SETTINGS = ["forceModeSetDamping", "forceModeSetGainScaling", "setWatchdog"]
 def make(**config: object) -> tuple[ur.URRobot, Rig]:
     rig = Rig()
     robot = ur.URRobot(
-        ur.URConfig(host="192.168.1.10", **config), interfaces=rig.factory, clock=rig.clock
+        ur.URConfig(host="192.168.1.10", **config),
+        interfaces=rig.factory,
+        clock=rig.clock,
+        program_stopper=rig.stop_program,
     )
     return robot, rig
 
@@ -241,6 +259,22 @@ def test_reupload_uploads_then_reapplies_the_settings():
     assert robot.reupload_script() is True
     assert rig.names(mark) == ["reuploadScript", *SETTINGS]
     assert robot.settings_confirmed
+
+
+def test_settings_refused_right_after_a_reupload_get_one_more_upload():
+    """ur_rtde's own background reconnect can replace or stop the program just uploaded
+    (seen against the emulator after a stall): one more upload, then the settings."""
+    robot, rig = connected()
+    rig.control.queued["forceModeSetDamping"] = [False]
+    mark = rig.mark()
+    assert robot.reupload_script() is True
+    names = rig.names(mark)
+    assert names[0] == "reuploadScript" and names[-4:] == ["reuploadScript", *SETTINGS]
+    assert names.count("reuploadScript") == 2 and robot.settings_confirmed
+    rig.control.returns["forceModeSetDamping"] = False  # refused every time: given up
+    with pytest.raises(ur.RobotUnavailable, match="forceModeSetDamping"):
+        robot.reupload_script()
+    assert not robot.settings_confirmed
 
 
 def test_reconnect_reconnects_the_dropped_interfaces_then_reapplies_the_settings():
@@ -799,7 +833,7 @@ def test_changes_while_disconnected_are_reported_on_restore():
         ur.RobotEventKind.PROTECTIVE_STOP,
         ur.RobotEventKind.PROGRAM_STOPPED,  # the unconfirmed program was stopped (below)
     ]
-    assert "stopScript" in rig.names(mark)
+    assert rig.dashboard_stops(mark) == 1 and "stopScript" not in rig.names(mark)
 
 
 def test_a_program_running_when_the_link_comes_back_is_stopped_until_reuploaded():
@@ -814,12 +848,55 @@ def test_a_program_running_when_the_link_comes_back_is_stopped_until_reuploaded(
     mark = rig.mark()
     status = robot.status()
     assert status.connected and not status.program_running and not robot.settings_confirmed
-    assert rig.names(mark).count("stopScript") == 1
+    # Stopped over the dashboard, in a thread (ur_rtde's stopScript can block for minutes
+    # while it reconnects), once: later reads of the running program do not stop it again.
+    assert rig.dashboard_stops(mark) == 1 and "stopScript" not in rig.names(mark)
+    robot.status()
+    assert rig.dashboard_stops(mark, wait_s=0.1) == 1
     assert not robot.speed_l(np.zeros(6), 1.0, 0.0)  # no motion until the settings are back
     assert robot.reupload_script()
     mark = rig.mark()
-    assert robot.status().can_move and "stopScript" not in rig.names(mark)
+    assert robot.status().can_move and rig.dashboard_stops(mark, wait_s=0.1) == 0
     assert robot.speed_l(np.zeros(6), 1.0, 0.0)
+
+
+def test_a_reupload_waits_for_the_dashboard_stop_in_progress():
+    """The stop must land before our new program, never on it."""
+    robot, rig = connected()
+    release = threading.Event()
+
+    def slow_stop(host: str) -> str:
+        release.wait(5.0)
+        rig.calls.append(("dashboard", "stop", (host,)))
+        return "Stopped"
+
+    robot._program_stopper = slow_stop
+    rig.receive.returns["isConnected"] = False
+    robot.status()
+    rig.receive.returns["isConnected"] = True
+    robot.status()  # the stop starts and waits
+    threading.Timer(0.2, release.set).start()
+    mark = rig.mark()
+    assert robot.reupload_script()
+    names = [n for _, n, _ in rig.calls[mark:]]
+    assert names.index("stop") < names.index("reuploadScript"), names
+
+
+def test_a_failed_dashboard_stop_is_logged_as_an_error(caplog):
+    robot, rig = connected()
+
+    def unreachable(host: str) -> str:
+        raise ur.RobotUnavailable(f"dashboard stop at {host}:29999 failed: refused")
+
+    robot._program_stopper = unreachable
+    rig.receive.returns["isConnected"] = False
+    robot.status()
+    rig.receive.returns["isConnected"] = True
+    with caplog.at_level("ERROR"):
+        robot.status()
+        robot._await_unwatched_stop()
+    assert "could not be stopped over the dashboard" in caplog.text
+    assert not robot.speed_l(np.zeros(6), 1.0, 0.0)
 
 
 def test_a_fresh_connection_never_stops_its_own_program():
@@ -827,7 +904,7 @@ def test_a_fresh_connection_never_stops_its_own_program():
     mark = rig.mark()
     for _ in range(5):
         assert robot.status().can_move
-    assert "stopScript" not in rig.names(mark)
+    assert "stopScript" not in rig.names(mark) and rig.dashboard_stops(mark, wait_s=0.1) == 0
 
 
 def test_an_unrecognised_value_is_an_event_once():
