@@ -12,28 +12,20 @@ from pathlib import Path
 import numpy as np
 from sqlalchemy import Engine, event
 from sqlmodel import Session
+from support.db import subject_database
 
 from control.link import WorkerLink
 from server import backends
-from server.db.engine import make_engine, migrate
-from server.db.models import Subject, TreatmentSession, User
+from server.db.models import TreatmentSession
 from server.db.telemetry import read_rows, sequence_gaps, stored_rows
 from server.recorder import Recorder
 
 
 def _one_session(tmp_path: Path) -> tuple[Engine, int, WorkerLink]:
     """A fresh SQLite database with one treatment session, and a started worker (twin)."""
-    url = f"sqlite:///{tmp_path / 'rec.db'}"
-    migrate(url)
-    engine = make_engine(url)
+    engine, user_id, subject_id = subject_database(tmp_path / "rec.db")
     with Session(engine) as db:
-        user = User(name="op", role="operator")
-        db.add(user)
-        db.commit()
-        subject = Subject(code="S01", created_by=user.id)
-        db.add(subject)
-        db.commit()
-        treatment = TreatmentSession(subject_id=subject.id, operator_id=user.id)
+        treatment = TreatmentSession(subject_id=subject_id, operator_id=user_id)
         db.add(treatment)
         db.commit()
         assert treatment.id is not None

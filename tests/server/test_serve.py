@@ -197,27 +197,19 @@ def test_a_session_left_running_by_a_dead_server_is_marked_interrupted_on_start(
     killing a server mid-session, comes with the session API.)"""
     from fastapi.testclient import TestClient
     from sqlmodel import Session, select
+    from support.db import subject_database
 
     from server.app import create_app
-    from server.db.engine import make_engine, migrate
     from server.db.events import verify_chain
-    from server.db.models import EventLog, Subject, TreatmentSession, User, utc_now
+    from server.db.models import EventLog, TreatmentSession, utc_now
 
-    url = f"sqlite:///{tmp_path / 'coilpilot.db'}"
-    migrate(url)
-    engine = make_engine(url)
+    engine, user_id, subject_id = subject_database(tmp_path / "coilpilot.db", code="S1")
     with Session(engine) as db:
-        user = User(name="op", role="operator")
-        db.add(user)
-        db.commit()
-        subject = Subject(code="S1", created_by=user.id)
-        db.add(subject)
-        db.commit()
         running = TreatmentSession(
-            subject_id=subject.id, operator_id=user.id, state="in_contact", started_at=utc_now()
+            subject_id=subject_id, operator_id=user_id, state="in_contact", started_at=utc_now()
         )
         ended = TreatmentSession(
-            subject_id=subject.id, operator_id=user.id, state="done", started_at=utc_now(),
+            subject_id=subject_id, operator_id=user_id, state="done", started_at=utc_now(),
             ended_at=utc_now(), outcome="done",
         )  # fmt: skip
         db.add(running)

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 from sqlalchemy import Engine
 from sqlmodel import Session, select
+from support.db import subject_database
 
 from control import tail
 from control.telemetry import TELEMETRY_DTYPE
 from server import tail_recovery
-from server.db.engine import make_engine, migrate
 from server.db.events import verify_chain
 from server.db.models import EventLog, Subject, TreatmentSession, User
 from server.db.telemetry import read_rows, sequence_gaps, stored_rows, write_chunk
@@ -33,15 +33,7 @@ def rows(first: int, end: int) -> np.ndarray:
 @pytest.fixture
 def engine(tmp_path: Path):
     (tmp_path / "db").mkdir()  # the tails are tmp_path's only other files
-    url = f"sqlite:///{tmp_path / 'db' / 'tails.db'}"
-    migrate(url)
-    engine = make_engine(url)
-    with Session(engine) as db:
-        user = User(name="op", role="operator")
-        db.add(user)
-        db.commit()
-        db.add(Subject(code="S01", created_by=user.id))
-        db.commit()
+    engine, _, _ = subject_database(tmp_path / "db" / "tails.db")
     yield engine
     engine.dispose()
 
