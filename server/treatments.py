@@ -501,12 +501,20 @@ class TreatmentRunner:
         it is committed, so a failed write (the database locked or its disk full) is
         retried with the same events on the next pump cycle instead of losing them."""
         events, next_seq = self._link.events_since(self._event_seq)
-        if not events:
-            self._event_seq = next_seq
+        lost = (events[0][0] if events else next_seq) - self._event_seq
+        if not events and not lost:
             return
         with self._mutex:
             done: tuple[int, str, str] | None = None
             with Session(self._engine) as db:
+                if lost:  # the link's bounded history moved on before they were logged
+                    _log.error("session event pump: %d worker events lost before logging", lost)
+                    append_event(
+                        db,
+                        kind="worker.events_lost",
+                        payload={"count": lost, "from_seq": self._event_seq},
+                        treatment_id=self._active,
+                    )
                 for _, event in events:
                     done = self._record(db, event) or done
                 db.commit()

@@ -75,3 +75,18 @@ def test_events_whose_write_failed_are_written_on_the_next_cycle_once(runner, tm
     assert _logged(engine) == ["robot: event 1", "robot: event 2", "robot: event 3"]
     with Session(engine) as db:
         assert verify_chain(db).ok
+
+
+def test_events_the_links_history_dropped_before_logging_are_counted_in_the_log(runner):
+    pump, events, engine = runner
+    events.history.extend(_robot_event(n) for n in range(5))
+    pump._follow()
+    events.history.extend(_robot_event(n) for n in range(5, 10))
+    dropped = events.events_since
+    events.events_since = lambda seq: ([e for e in dropped(seq)[0] if e[0] >= 8], 10)
+    pump._follow()  # events 5, 6 and 7 fell out of the history
+    assert _logged(engine)[-2:] == ["robot: event 8", "robot: event 9"]
+    with Session(engine) as db:
+        (lost,) = db.exec(select(EventLog).where(EventLog.kind == "worker.events_lost"))
+        assert lost.payload == {"count": 3, "from_seq": 5}
+        assert verify_chain(db).ok
