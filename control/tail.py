@@ -12,9 +12,11 @@ heartbeat). The rows are still in the worker's mapping of the shared ring. So:
 * a worker that ends orphaned writes the rows its ring still holds to ``<ring>.tail.npy``
   (:func:`write_tail`: a temporary file, flushed to disk, then renamed, so that a reader never
   sees half a file);
-* the next server start waits for orphans still running (:func:`live_orphans`), then stores
-  the tails' rows that its database lacks into their sessions (server.tail_recovery) and
-  removes the files.
+* the next server start waits for orphans still running (server.tail_recovery reads each
+  record with :func:`read_worker_record`, so that one it cannot read is set aside instead of
+  stopping the start), then stores the tails' rows that its database lacks into their
+  sessions and removes the files. :func:`worker_records` and :func:`live_orphans` are the
+  strict forms (any unreadable record raises), for tools and tests.
 
 The file is NumPy's ``.npy`` format of :data:`control.telemetry.TELEMETRY_DTYPE` rows in
 sequence order (no pickle), ``seq`` numbering the ring of the server run that was killed.
