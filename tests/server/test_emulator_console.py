@@ -49,9 +49,11 @@ def test_a_session_through_ur_rtde_ends_safely_with_its_samples_and_a_kill_frees
                 # thread up to several ms late, and the supervisor's loop-overrun check (3
                 # periods) stops the session: a safe stop, the only one accepted here.
                 assert "control cycle took" in str(exc), exc
+                least_rows = 1  # stopped wherever the overrun came, perhaps within 1 s
                 session_id = int(operator.call("sessions", "GET", "/api/v1/sessions")[0]["id"])
                 operator.call("abort", "POST", f"/api/v1/sessions/{session_id}/abort", json={})
             else:
+                least_rows = 500  # 2 s in contact at 500 Hz, besides the approach
                 time.sleep(2.0)
                 assert operator.session(session_id)["state"] == "in_contact"
                 operator.call("finish", "POST", f"/api/v1/sessions/{session_id}/finish")
@@ -86,6 +88,7 @@ def test_a_session_through_ur_rtde_ends_safely_with_its_samples_and_a_kill_frees
     try:
         with Session(engine) as db:
             assert sequence_gaps(db, session_id) == []
-            assert stored_rows(db, session_id) == row["last_seq"] - row["first_seq"] + 1 > 500
+            expected = row["last_seq"] - row["first_seq"] + 1
+            assert stored_rows(db, session_id) == expected >= least_rows
     finally:
         engine.dispose()
