@@ -36,7 +36,6 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import Engine
-from sqlalchemy.exc import SQLAlchemyError
 from sqlmodel import Session
 
 from control import controller as ctl
@@ -58,6 +57,7 @@ from server.db.models import (
     TreatmentSession,
     utc_now,
 )
+from server.event_backlog import EventBacklog
 from server.installation import Installation
 from server.live import json_safe
 from server.recorder import Recorder
@@ -247,6 +247,7 @@ class TreatmentRunner:
         self._event_seq = link.events_since(0)[1]
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._backlog = EventBacklog(engine)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -261,6 +262,7 @@ class TreatmentRunner:
         if self._thread is not None:
             self._thread.join(5.0)
             self._thread = None
+        self._backlog.close()
         self._follow()
 
     @property
@@ -352,17 +354,23 @@ class TreatmentRunner:
         return None if row is None else float(row["t_s"][0])
 
     def _log(
-        self, kind: str, payload: dict[str, Any], who: Principal | None, treatment_id: int | None
+        self,
+        kind: str,
+        payload: dict[str, Any],
+        who: Principal | None,
+        treatment_id: int | None,
+        *,
+        fast: bool = False,
     ) -> None:
-        with Session(self._engine) as db:
-            append_event(
-                db,
-                kind=kind,
-                payload={**payload, "t_s": self._robot_time()},
-                user_id=None if who is None else who.user_id,
-                treatment_id=treatment_id,
-            )
-            db.commit()
+        """Log what the server did (it has happened: a refused write is kept and written
+        later, :mod:`server.event_backlog`, never an error for the operator)."""
+        self._backlog.log(
+            kind,
+            {**payload, "t_s": self._robot_time()},
+            user_id=None if who is None else who.user_id,
+            treatment_id=treatment_id,
+            fast=fast,
+        )
 
     def confirm(self, treatment_id: int, who: Principal, plan_id: int) -> dict[str, Any]:
         """Confirm the previewed plan: the approach starts and the session is recorded."""
@@ -413,10 +421,9 @@ class TreatmentRunner:
     def stop_robot(self, who: Principal) -> dict[str, Any]:
         """Stop, whatever is active (a stop is never refused while the worker runs)."""
         reply = self._link.request(sm.Stop())
-        try:
-            self._log("robot.stop_requested", {"user": who.name}, who, self.active)
-        except SQLAlchemyError as exc:  # the robot is stopped: that must not read as failed
-            _log.error("STOP by %s done, but not written to the event log: %s", who.name, exc)
+        # The robot is stopped: the reply must neither wait behind another program's
+        # database lock nor read as failed; the pump writes the entry if this cannot.
+        self._log("robot.stop_requested", {"user": who.name}, who, self.active, fast=True)
         return dict(reply.data.get("session", {}))
 
     def abort(self, treatment_id: int, who: Principal, reason: str) -> dict[str, Any]:
@@ -471,6 +478,7 @@ class TreatmentRunner:
     def _pump(self) -> None:
         while not self._stop.wait(0.05):
             try:
+                self._backlog.flush()
                 self._follow()
                 self._guard_approach()
             except Exception:  # the log must keep up; a failure is retried next time

@@ -7,6 +7,7 @@ lowered to 0.2 s so that a refused write does not wait the production 10 s."""
 from __future__ import annotations
 
 import sqlite3
+import time
 from collections.abc import Iterator
 from contextlib import closing, contextmanager
 from pathlib import Path
@@ -19,7 +20,8 @@ from support.net import free_port
 from server.app import create_app
 from server.auth import authenticate
 from server.db import engine as db_engine
-from server.db.models import ApiToken, User
+from server.db.events import verify_chain
+from server.db.models import ApiToken, EventLog, User
 from server.settings import load_settings
 
 ADMIN_PASSWORD = "the admin's long password"
@@ -96,3 +98,31 @@ def test_a_tokens_last_use_is_stored_at_most_once_a_minute(console) -> None:
     for _ in range(5):
         assert authenticate(engine, secret) is not None
     assert last_used() == first
+
+
+def test_a_stop_the_database_refused_reaches_the_audit_log_once_it_can(console) -> None:
+    client, database = console
+    admin = _login(client)
+    engine = client.app.state.engine  # type: ignore[attr-defined]
+
+    def stops() -> list[EventLog]:
+        with Session(db_engine.quick(engine)) as db:
+            rows = db.exec(select(EventLog).where(EventLog.kind == "robot.stop_requested"))
+            return list(rows.all())
+
+    before = len(stops())
+    with write_locked(database):
+        started = time.monotonic()
+        stop = client.post("/api/v1/control/stop", headers=admin)
+        assert stop.status_code == 200, stop.text
+        assert time.monotonic() - started < 1.0  # not behind the other program's lock
+        time.sleep(1.2)
+        assert len(stops()) == before
+    deadline = time.monotonic() + 10.0
+    while len(stops()) == before:  # the session event pump writes it
+        assert time.monotonic() < deadline, "the refused STOP never reached the audit log"
+        time.sleep(0.05)
+    entry = stops()[-1]
+    assert entry.payload["user"] == "admin" and entry.payload["written_late_s"] >= 1.0
+    with Session(engine) as db:
+        assert verify_chain(db).ok
