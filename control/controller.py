@@ -419,28 +419,40 @@ speedL acceleration (half: the robot's response lags the command)."""
 
 
 def follow_speed_cap(
-    motion: MotionPhase, sphere_distance_m: float, limits: SafetyLimits, braking_mps2: float
+    motion: MotionPhase,
+    sphere_distance_m: float,
+    limits: SafetyLimits,
+    braking_mps2: float,
+    to_final_s: float = math.inf,
 ) -> float:
     """The fastest linear speed [m/s] a command that follows a plan may ask for:
     :data:`FOLLOW_SPEED_MARGIN` × the limit of the speed zone the TCP is in (SAFETY 5, as the
     supervisor's speed check defines the zones; contact and retract have no followed plan
     and get the final-approach limit). Outside the near zone it is also held to what can
     still brake at ``braking_mps2`` [m/s²] to the near zone's cap at its boundary:
-    ``sqrt(v_near² + 2 a (d - band))``.
+    ``sqrt(v_near² + 2 a (d - band))``; and, ``to_final_s`` [s] of plan time before the final
+    approach begins (where the zone is chosen by plan time, not by distance), to what can
+    still brake to the final approach's cap by then: ``v_final + a · to_final_s``.
 
-    The plans cruise at 80 % of their zone's limit and stop at the near zone's boundary; only
-    the correction toward a plan the robot lags behind (a late cycle, ur_rtde's latency, the
-    UR's acceleration limits) can ask for more, and catching up must carry the coil neither
-    over its zone's limit nor into the near zone faster than that zone allows.
+    The plans cruise at 80 % of their zone's limit and stop at the near zone's boundary and
+    at the final approach's start; only the correction toward a plan the robot lags behind (a
+    late cycle, ur_rtde's latency, the UR's acceleration limits, robot states that come late)
+    can ask for more, and catching up must carry the coil neither over its zone's limit nor
+    into the near zone or the final approach faster than that zone allows (through ur_rtde,
+    an arm catching up on its arc at the near zone's cap was still at 45 mm/s when plan time
+    reached the final approach, whose limit is 10 mm/s).
     """
     near_cap = FOLLOW_SPEED_MARGIN * limits.speed_near_sphere_mps
+    final_cap = FOLLOW_SPEED_MARGIN * limits.speed_final_approach_mps
     if motion is not MotionPhase.FREE:
-        return FOLLOW_SPEED_MARGIN * limits.speed_final_approach_mps
+        return final_cap
+    # (not > 0 also when NaN: brake now)
+    to_final = final_cap + braking_mps2 * (to_final_s if to_final_s > 0.0 else 0.0)
     outside = sphere_distance_m - limits.near_sphere_band_m
     if not outside > 0.0:  # inside the near zone, or NaN: the slower zone
-        return near_cap
+        return min(near_cap, to_final)
     braking = math.sqrt(near_cap * near_cap + 2.0 * braking_mps2 * outside)
-    return min(FOLLOW_SPEED_MARGIN * limits.speed_free_mps, braking)
+    return min(FOLLOW_SPEED_MARGIN * limits.speed_free_mps, braking, to_final)
 
 
 def _follow(
@@ -621,11 +633,13 @@ def _step(
         held = replace(state, plan_t0_s=state.plan_t0_s + params.period_s)
         return Step(held, (SpeedL(_STILL, params.speed_acceleration),), verdict)
     if state.phase in (Phase.APPROACH, Phase.ZEROING):
+        plan = state.plan
         cap = follow_speed_cap(
             facts.motion,
             sphere_surface_distance(T[:3, 3], sphere_centre, setup.sphere_radius),
             params.safety,
             FOLLOW_BRAKING_FRACTION * params.speed_acceleration,
+            plan.t_approach_start - tau if isinstance(plan, ApproachPlan) else math.inf,
         )
         if state.phase is Phase.APPROACH:
             return _approach(state, verdict, measurement, tau, params, cap)

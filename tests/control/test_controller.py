@@ -429,6 +429,24 @@ def test_outside_the_near_zone_the_cap_can_brake_to_the_near_cap_at_its_boundary
     assert near <= cap <= 0.9 * limits.speed_free_mps
 
 
+@given(
+    to_final=st.floats(-1.0, 2.0),
+    distance=st.floats(0.0, 0.5),
+    braking=st.floats(0.01, 2.0),
+)
+def test_before_the_final_approach_the_cap_can_brake_to_its_limit_when_plan_time_gets_there(
+    to_final, distance, braking
+):
+    """An arm catching up on its plan is never faster, when plan time turns to the final
+    approach, than braking at ``braking`` from the cap leaves it: at most the final cap."""
+    limits = ctl.ControllerParams().safety
+    cap = ctl.follow_speed_cap(MotionPhase.FREE, distance, limits, braking, to_final)
+    final = 0.9 * limits.speed_final_approach_mps
+    assert final <= cap <= final + braking * max(to_final, 0.0) + 1e-12
+    assert cap <= ctl.follow_speed_cap(MotionPhase.FREE, distance, limits, braking)
+    assert ctl.follow_speed_cap(MotionPhase.FREE, distance, limits, braking, math.nan) == final
+
+
 @settings(max_examples=200, deadline=None)
 @given(
     fraction=st.floats(0.0, 1.0),

@@ -7,6 +7,7 @@ orphaned worker ends by itself."""
 
 from __future__ import annotations
 
+import re
 import socket
 import time
 from pathlib import Path
@@ -21,6 +22,11 @@ ADMIN_PASSWORD = "the emulated console's admin"
 WORKER_GONE_WITHIN_S = 40.0
 """Server heartbeat lost 10 s -> the worker ends; its clean-up against the vanished emulator
 is cut off at control.worker.CLEANUP_LIMIT_S (15 s)."""
+_SAFETY_STOP = (
+    r"before contact: ((protective stop|stopped): )?(control cycle took|TCP speed [0-9.]+ mm/s "
+    r"(within 50 mm of the keep-out sphere|on the final approach))"
+)
+"""The supervisor's stops this machine's timing can cause (see the test)."""
 HOST = "127.0.0.14"
 """This test's emulator address (other tests use 127.0.0.2-.13)."""
 
@@ -45,10 +51,15 @@ def test_a_session_through_ur_rtde_ends_safely_with_its_samples_and_a_kill_frees
             try:
                 session_id = operator.drive_to_contact()
             except ConsoleError as exc:
-                # Known (docs/ur-emulator.md): this VM's kernel wakes a sleeping real-time
-                # thread up to several ms late, and the supervisor's loop-overrun check (3
-                # periods) stops the session: a safe stop, the only one accepted here.
-                assert "control cycle took" in str(exc), exc
+                # Known (docs/ur-emulator.md): on this 2-core VM the kernel wakes a sleeping
+                # real-time thread up to several ms late (the loop-overrun check, 3 periods,
+                # stops the session), and the emulator, a Python process sharing the cores
+                # with the console, is descheduled for up to 200 ms: the worker then acts on
+                # a robot state that stopped advancing and the arm lags its plan, so that its
+                # catch-up meets a speed-zone check. Either is the safety layer stopping the
+                # session before contact, the only ends accepted here; a refused command, a
+                # lost link or anything else fails.
+                assert re.search(_SAFETY_STOP, str(exc)), exc
                 least_rows = 1  # stopped wherever the overrun came, perhaps within 1 s
                 session_id = int(operator.call("sessions", "GET", "/api/v1/sessions")[0]["id"])
                 operator.call("abort", "POST", f"/api/v1/sessions/{session_id}/abort", json={})
