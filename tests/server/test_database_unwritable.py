@@ -6,15 +6,14 @@ lowered to 0.2 s so that a refused write does not wait the production 10 s."""
 
 from __future__ import annotations
 
-import sqlite3
 import time
 from collections.abc import Iterator
-from contextlib import closing, contextmanager
 from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
 from sqlmodel import Session, select
+from support.db import write_locked
 from support.net import free_port
 
 from server.app import create_app
@@ -37,17 +36,6 @@ def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[TestClie
         )
         with TestClient(create_app(settings)) as client:
             yield client, data / "coilpilot.db"
-
-
-@contextmanager
-def write_locked(database: Path) -> Iterator[None]:
-    """Another connection holds the database's write lock for the block."""
-    with closing(sqlite3.connect(database, isolation_level=None, timeout=30)) as holder:
-        holder.execute("BEGIN EXCLUSIVE")
-        try:
-            yield
-        finally:
-            holder.execute("COMMIT")
 
 
 def _login(client: TestClient) -> dict[str, str]:

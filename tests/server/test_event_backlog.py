@@ -7,17 +7,15 @@ write does not wait the production 10 s."""
 from __future__ import annotations
 
 import logging
-import sqlite3
 import threading
 import time
 from collections.abc import Iterator
-from contextlib import closing, contextmanager
 from pathlib import Path
 
 import pytest
 from sqlalchemy import Engine
 from sqlmodel import Session, col, select
-from support.db import subject_database
+from support.db import subject_database, write_locked
 
 from server import event_backlog
 from server.db import engine as db_engine
@@ -36,17 +34,6 @@ def database(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[tuple[
         yield engine, path
     finally:
         engine.dispose()
-
-
-@contextmanager
-def write_locked(path: Path) -> Iterator[None]:
-    """Another program holds the database's write lock for the block."""
-    with closing(sqlite3.connect(path, isolation_level=None, timeout=30)) as holder:
-        holder.execute("BEGIN EXCLUSIVE")
-        try:
-            yield
-        finally:
-            holder.execute("COMMIT")
 
 
 def _entries(engine: Engine) -> list[EventLog]:

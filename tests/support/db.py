@@ -1,8 +1,12 @@
 """A migrated SQLite database with one operator and one subject, for tests that store
-sessions, telemetry or events without starting a console."""
+sessions, telemetry or events without starting a console; and another program holding a
+SQLite file's write lock."""
 
 from __future__ import annotations
 
+import sqlite3
+from collections.abc import Iterator
+from contextlib import closing, contextmanager
 from pathlib import Path
 
 from sqlalchemy import Engine
@@ -28,3 +32,15 @@ def subject_database(path: Path, code: str = "S01") -> tuple[Engine, int, int]:
         db.commit()
         assert subject.id is not None
         return engine, user.id, subject.id
+
+
+@contextmanager
+def write_locked(path: Path) -> Iterator[None]:
+    """Another connection (as another program would) holds the write lock of the SQLite file
+    at ``path`` for the block."""
+    with closing(sqlite3.connect(path, isolation_level=None, timeout=30)) as holder:
+        holder.execute("BEGIN EXCLUSIVE")
+        try:
+            yield
+        finally:
+            holder.execute("COMMIT")
