@@ -11,7 +11,9 @@ no other session can be planned meanwhile.
 A pump thread follows the worker's events: the active session's state and history are written
 to its row, and the events that matter for review (state changes, plans, safety trips, robot
 faults, controller events, worker errors) go to the hash-chained event log. Robot, safety and
-worker-error events are logged even with no active session.
+worker-error events are logged even with no active session. What the runner itself did (a plan
+asked for, a command, STOP) is logged through server.event_backlog: an entry the database
+refuses is kept and written later, never an error for an action the robot has already taken.
 
 Who may do what (routes enforce roles, this module the lock): commands that start motion
 (plan, confirm, resume) need the control lock and a fresh console heartbeat
