@@ -46,6 +46,9 @@ TAIL_DIR_NAME = "worker-tails"
 ORPHAN_WAIT_S = ORPHAN_AFTER_S + CLEANUP_LIMIT_S + 5.0
 """[s] the longest an orphan may still run at start before it is killed: its own end
 (10 s after the last heartbeat), its bounded clean-up (15 s) and 5 s for the tail file."""
+KILL_WAIT_S = 2.0
+"""[s] how long a killed orphan is given to be gone before its record is judged (a process
+that SIGKILL has not ended by then keeps its record for the next start)."""
 CHUNK_ROWS = 500
 """Rows per stored chunk (as the recorder: 1 s at 500 Hz)."""
 
@@ -105,6 +108,11 @@ def wait_for_orphans(directory: Path, timeout_s: float = ORPHAN_WAIT_S) -> list[
                 )
             else:
                 message = f"the orphaned worker {record.pid} outlived {timeout_s:.0f} s: killed"
+                # SIGKILL is delivered asynchronously: on a loaded machine the process ran on
+                # for a moment, and its record was then kept although it had been killed.
+                killed_by = time.monotonic() + KILL_WAIT_S
+                while record.running() and time.monotonic() < killed_by:
+                    time.sleep(0.01)
             _log.error("%s", message)
         else:
             message = f"the orphaned worker {record.pid} ended"
