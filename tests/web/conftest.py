@@ -8,6 +8,7 @@ directory, there too; a failed test also leaves a screenshot of each page it had
 
 from __future__ import annotations
 
+import logging
 import os
 import shutil
 from collections.abc import Callable, Generator, Iterator
@@ -15,6 +16,7 @@ from pathlib import Path
 
 import pytest
 from playwright.sync_api import Browser, Page, ViewportSize, expect, sync_playwright
+from playwright.sync_api import TimeoutError as PlaywrightTimeoutError
 
 from bench.console import ConsoleProcess
 
@@ -43,6 +45,23 @@ def pytest_runtest_makereport(
     report: pytest.TestReport = yield
     item.stash.setdefault(_REPORTS, {})[report.when] = report
     return report
+
+
+SCREENSHOT_TIMEOUT_MS = 15_000
+"""A screenshot is an artifact, never a check: on the loaded 2-core CI machine Chromium's
+full-page capture sometimes waited 30 s for a frame of the 3D view's frame (its own renderer,
+software WebGL) after the console restarted, while every assertion on the page had passed."""
+
+
+def _screenshot(page: Page, path: Path) -> None:
+    """A full-page PNG at ``path`` (and in COILPILOT_ARTIFACTS), or an error logged if
+    Chromium cannot capture one in :data:`SCREENSHOT_TIMEOUT_MS`."""
+    try:
+        page.screenshot(path=path, full_page=True, timeout=SCREENSHOT_TIMEOUT_MS)
+    except PlaywrightTimeoutError as exc:
+        logging.getLogger(__name__).error("screenshot %s not taken: %s", path.name, exc)
+        return
+    _save(path)
 
 
 def _save(path: Path) -> None:
@@ -106,8 +125,7 @@ def shoot(tmp_path: Path, request: pytest.FixtureRequest) -> Shoot:
         count += 1
         path = tmp_path / f"{request.node.name}-{count:02d}-{name}.png"
         page.evaluate("window.scrollTo(0, 0)")  # the sticky bar would stand where it was scrolled
-        page.screenshot(path=path, full_page=True)
-        _save(path)
+        _screenshot(page, path)
         return path
 
     return take
@@ -139,9 +157,7 @@ def open_page(
     call = request.node.stash.get(_REPORTS, {}).get("call")
     if call is not None and call.failed:
         for i, page in enumerate(pages):
-            path = tmp_path / f"{request.node.name}-failed-{i}.png"
-            page.screenshot(path=path, full_page=True)
-            _save(path)
+            _screenshot(page, tmp_path / f"{request.node.name}-failed-{i}.png")
     for context in contexts:
         context.close()
     assert not errors, f"uncaught errors in the page: {errors}"

@@ -402,7 +402,9 @@ def test_stop_reaches_the_server_while_the_3d_view_is_blocked_rendering_a_frame(
         })""",
         BUSY_MS,
     )
-    page.wait_for_timeout(500)  # the view's next frame has begun (checked below)
+    # the view's next frame has begun (checked below); on the loaded CI machine it began up
+    # to 0.8 s after the request, so the wait is 1.5 s, well inside the busy frame
+    page.wait_for_timeout(1500)
     page.keyboard.press("Space")
     page.wait_for_timeout(1000)
     page.mouse.click(stop_box["x"] + stop_box["width"] / 2, stop_box["y"] + stop_box["height"] / 2)
