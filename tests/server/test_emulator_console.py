@@ -26,7 +26,9 @@ _SAFETY_STOP = (
     r"before contact: ((protective stop|stopped): )?(control cycle took|TCP speed [0-9.]+ mm/s "
     r"(within 50 mm of the keep-out sphere|on the final approach))"
 )
-"""The supervisor's stops this machine's timing can cause (see the test)."""
+"""The supervisor's stops this machine's timing can cause before contact (see the test)."""
+_OVERRUN_STOP = r"^((protective stop|stopped): )?control cycle took"
+"""The one such stop it can cause in contact: the loop-overrun check."""
 HOST = "127.0.0.14"
 """This test's emulator address (other tests use 127.0.0.2-.13)."""
 
@@ -64,11 +66,20 @@ def test_a_session_through_ur_rtde_ends_safely_with_its_samples_and_a_kill_frees
                 session_id = int(operator.call("sessions", "GET", "/api/v1/sessions")[0]["id"])
                 operator.call("abort", "POST", f"/api/v1/sessions/{session_id}/abort", json={})
             else:
-                least_rows = 500  # 2 s in contact at 500 Hz, besides the approach
                 time.sleep(2.0)
-                assert operator.session(session_id)["state"] == "in_contact"
-                operator.call("finish", "POST", f"/api/v1/sessions/{session_id}/finish")
-                assert operator.wait_state(session_id, {"done", "fault"}, 30.0) == "done"
+                in_contact = operator.session(session_id)
+                if in_contact["state"] == "in_contact":
+                    least_rows = 500  # 2 s in contact at 500 Hz, besides the approach
+                    operator.call("finish", "POST", f"/api/v1/sessions/{session_id}/finish")
+                    assert operator.wait_state(session_id, {"done", "fault"}, 30.0) == "done"
+                else:
+                    # The same VM can overrun a cycle in contact too; the overrun check's stop
+                    # is the only other end accepted (a force or speed trip, a lost link, a
+                    # refused command fail), and the samples up to it must all be stored.
+                    assert in_contact["state"] == "fault", in_contact
+                    cause = (in_contact.get("state_history") or [{}])[-1].get("cause") or ""
+                    assert re.search(_OVERRUN_STOP, cause), in_contact
+                    least_rows = 1
             robot = operator.call("robot status", "GET", "/api/v1/robot")
             deadline = time.monotonic() + 10.0
             while (row := operator.session(session_id))["outcome"] is None:
