@@ -1,14 +1,22 @@
 """Speed of the twin with the controller in the loop, as JSON (not a timed test).
 
-Runs the standard scene (``sim.twin.Twin()``) under the real control loop
-(``control.loop.run``): approach, contact, zeroing, then ``--contact-s`` seconds of force
-control. Per control period (2 ms of simulated time, 1 ms physics) it times the twin's part
-(``robot.wait_period``: physics, UR emulation, tracker emulation) and the whole cycle (read,
-controller step with its safety checks, send, twin), and reports:
+Runs the standard scene under the real control loop (``control.loop.run``): approach,
+contact, zeroing, then ``--contact-s`` seconds of force control, twice:
+
+* ``in_process``: the twin the experiments use (``sim.twin.Twin()``, lock step in this
+  process; commands drive the period that follows them);
+* ``pipelined``: the pipelined twin (``sim.pipelined.PipelinedTwin``: the twin in a second
+  process simulating period k while the controller computes from the state at k, so a
+  command takes effect one period later, as on the UR; bit for bit the in-process twin with
+  ``command_latency_periods = 1``).
+
+Per control period (2 ms of simulated time, 1 ms physics) it times ``robot.wait_period``
+(in process: the twin's physics, UR emulation and tracker emulation; pipelined: the wait for
+the twin's process) and the whole cycle, and reports for each:
 
 * ``rtf_contact``: simulated seconds per wall second over every force-control cycle (a mean:
   the cycles in which the tracker emulation measures a 60 Hz frame count too);
-* ``twin_us_p50``: the twin's part of a period in contact;
+* ``twin_us_p50``: ``wait_period`` in contact;
 * ``controller_us_p50``: the rest of the cycle (read, step, safety, send) in contact;
 * ``rtf_run``: the whole run's simulated time over its wall time.
 
@@ -19,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -27,8 +36,11 @@ import numpy as np
 from bench.report import emit
 from control import controller as ctl
 from control import loop
+from control.robot.protocol import Robot
+from control.tracker.protocol import Tracker
 from sim.experiments import ground_truth_setup
-from sim.twin import Twin
+from sim.pipelined import PipelinedTwin
+from sim.twin import Twin, TwinParams
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -39,24 +51,37 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if not 0.1 <= args.contact_s <= 60.0:
         parser.error("--contact-s must be in [0.1, 60]")
-    emit(measure(args.contact_s), args.out)
+    emit(measure_both(args.contact_s), args.out)
 
 
-def measure(contact_s: float) -> dict[str, Any]:
+def measure_both(contact_s: float) -> dict[str, Any]:
+    """Both twins' figures (module docstring), in process first."""
+    return {"in_process": measure(contact_s), "pipelined": measure(contact_s, pipelined=True)}
+
+
+def measure(contact_s: float, *, pipelined: bool = False) -> dict[str, Any]:
     """The figures of one run with ``contact_s`` seconds of force control (module docstring)."""
-    twin = Twin()
-    twin.run_periods(20)
-    setup = ground_truth_setup(twin)
+    if not pipelined:
+        twin = Twin()
+        twin.run_periods(20)
+        return _measure(twin.robot, twin.tracker, ground_truth_setup(twin), contact_s)
+    late = replace(TwinParams(), ur=replace(TwinParams().ur, command_latency_periods=1))
+    with PipelinedTwin(late) as pipe:
+        pipe.run_periods(20)
+        return _measure(pipe.robot, pipe.tracker, pipe.call(ground_truth_setup), contact_s)
+
+
+def _measure(robot: Robot, tracker: Tracker, setup: ctl.Setup, contact_s: float) -> dict[str, Any]:
 
     twin_ns: list[int] = []
-    wait_period = twin.robot.wait_period
+    wait_period = robot.wait_period
 
     def timed_wait(t_start: float) -> None:
         start = time.perf_counter_ns()
         wait_period(t_start)
         twin_ns.append(time.perf_counter_ns() - start)
 
-    twin.robot.wait_period = timed_wait  # type: ignore[method-assign]
+    robot.wait_period = timed_wait  # type: ignore[method-assign]
     cycle_ns: list[int] = []
     phases: list[ctl.Phase] = []
     in_force_control = [0]
@@ -72,8 +97,8 @@ def measure(contact_s: float) -> dict[str, Any]:
 
     started = time.perf_counter()
     result = loop.run(
-        twin.robot,
-        twin.tracker,
+        robot,
+        tracker,
         setup,
         ctl.ControllerParams(),
         duration_s=120.0,

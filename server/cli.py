@@ -70,6 +70,14 @@ def _parser() -> argparse.ArgumentParser:
     paper.add_argument("--out", type=Path, required=True, help="output directory")
     paper.add_argument("--quick", action="store_true", help="shorter runs (12 s, E5 22 s)")
     paper.add_argument("--seed", type=_positive_int, default=0, help="random seed (default 0)")
+    paper.add_argument(
+        "--command-latency",
+        type=int,
+        choices=(0, 1),
+        default=0,
+        help="periods the twin applies each speedL/servoL/forceMode late: 0 (default, the "
+        "twin as identified) or 1 (the UR's RTDE timing)",
+    )
     one = which.add_parser(
         "run",
         help="one run from a scenario file",
@@ -258,7 +266,9 @@ def _fail(command: str, exc: Exception) -> int:
 
 def _experiment(args: argparse.Namespace) -> int:
     if args.experiment == "paper":
-        paper_config = paper.PaperConfig.of(quick=args.quick, seed=args.seed)
+        paper_config = paper.PaperConfig.of(
+            quick=args.quick, seed=args.seed, command_latency_periods=args.command_latency
+        )
         try:
             result = paper.run_paper(paper_config, progress=lambda m: print(f"  {m}", flush=True))
             written = paper.write_outputs(result, args.out)
@@ -360,11 +370,15 @@ def _bench(args: argparse.Namespace) -> int:
             figures_loop["baseline"] = loop.baseline(args.baseline_s)
         emit(figures_loop, args.out)
         return 0
-    figures: dict[str, Any] = twin.measure(contact_s=3.0)
+    figures: dict[str, Any] = twin.measure_both(contact_s=3.0)
+    in_process, pipelined = figures["in_process"], figures["pipelined"]
     report = {
-        "rtf": figures["rtf_contact"],
-        "step_us_p50": figures["twin_us_p50"],
-        "controller_us_p50": figures["controller_us_p50"],
+        "rtf": pipelined["rtf_contact"],
+        "rtf_of": "the pipelined twin (sim.pipelined; one period of command latency, as on "
+        "the UR); rtf_in_process is the in-process twin the experiments use",
+        "rtf_in_process": in_process["rtf_contact"],
+        "step_us_p50": in_process["twin_us_p50"],
+        "controller_us_p50": in_process["controller_us_p50"],
         **figures,
         "paper_wall_s": None,
     }

@@ -97,6 +97,7 @@ KEYS: Mapping[str, tuple[str, ...]] = MappingProxyType(
             "drift_torque_nm_per_s",
             "payload_mass_error_kg",
         ),
+        "robot": ("command_latency_periods",),
         "scalp": ("timeconst_s", "dampratio", "friction"),
         "stage": ("start_s", "displacement_mm", "speed_mm_s", "retarget"),
     }
@@ -533,7 +534,7 @@ class _Parser:
                 base,
                 scene=scene,
                 polaris=self.tracker(),
-                ur=self.ft(),
+                ur=self.robot(self.ft()),
                 **_given(seed=seed, start_tool_pose=self.home()),
             )
 
@@ -626,6 +627,10 @@ class _Parser:
         )
         with _building(self.source, "ft"):
             return replace(ur, ft=replace(ur.ft, **changes))
+
+    def robot(self, ur: URControllerParams) -> URControllerParams:
+        latency = self.table("robot").integer("command_latency_periods", low=0, high=1)
+        return ur if latency is None else replace(ur, command_latency_periods=latency)
 
     # ------------------------------------------------------------------ target and start
 

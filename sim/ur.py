@@ -12,9 +12,17 @@ the coil into the head reads + along tool +z, the sign of the ``force_mode`` wre
   (2 ms, a whole number of steps). :meth:`~TwinRobot.init_period` returns the simulated time,
   :meth:`~TwinRobot.wait_period` advances exactly one period (lock step, deterministic);
   ``paced=True`` also sleeps so that simulated time never runs ahead of the monotonic wall
-  clock (if the twin falls behind it does not catch up in a burst). Commands take effect at
-  the next period, as on the UR. Blocking commands (move_l, the stops, close) run periods
-  internally, calling the physics listeners, and kick the watchdog while they run.
+  clock (if the twin falls behind it does not catch up in a burst). By default
+  (``command_latency_periods`` 0) a command drives the period that follows the call, whose
+  start is the state it was computed from. With latency 1 (the UR's RTDE timing) the
+  commands of :data:`DEFERRED_COMMANDS` (speed_l, servo_l, force_mode, the force-mode
+  settings, zero_ft_sensor and the watchdog's) are validated and accepted or refused when
+  called, and applied (the watchdog kicked) one period late, at the start of the period
+  after the one in flight, if the program still accepts them then (else dropped, the reason
+  in :attr:`~TwinRobot.last_error`; a stop of the program drops them); every other command
+  first lets the period in flight run and applies the commands sent before it, then acts.
+  Blocking commands (move_l, the stops, close) run periods internally, calling the physics
+  listeners, and kick the watchdog while they run.
 * **Joint reference.** Per period the controller computes joint speeds ``q̇`` and integrates
   ``q_ref``; inside the period the reference is interpolated at every physics step (pitfall 2)
   and the servos get ``ctrl = q_ref(t) + (kv/kp)·q̇``
@@ -71,6 +79,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -110,6 +119,40 @@ class _Mode(enum.Enum):
     MOVE = "move_l"
     FORCE = "force_mode"
     BRAKE = "brake"
+
+
+@dataclass(frozen=True)
+class Deferred:
+    """A command the program may apply later than it was called (``command_latency_periods``,
+    the pipelined twin): its name and validated arguments (:func:`validate_command`)."""
+
+    command: str
+    args: tuple[Any, ...]
+
+
+@dataclass(frozen=True)
+class ScriptState:
+    """What decides, when a command is called, whether the program accepts it."""
+
+    connected: bool
+    safety: SafetyMode
+    runtime: RuntimeState
+    stop_reason: str
+    in_force_mode: bool
+
+
+DEFERRED_COMMANDS = (
+    "speed_l",
+    "servo_l",
+    "force_mode",
+    "kick_watchdog",
+    "force_mode_set_damping",
+    "force_mode_set_gain_scaling",
+    "zero_ft_sensor",
+    "set_watchdog",
+)
+"""The commands that take effect with the latency (realtime and setting commands); every
+other command acts at once, after the period in flight."""
 
 
 @dataclass
@@ -280,6 +323,9 @@ class TwinRobot:
         self._stop_reason = ""
         self._watchdog_s = math.inf
         self._last_kick = float(data.time)
+        self._latency = self._params.command_latency_periods
+        self._issued: list[Deferred] = []  # this cycle's (latency 1)
+        self._due: list[Deferred] = []  # to apply at the start of the next period
         self._set_script_defaults()
         self._refresh()
 
@@ -350,6 +396,7 @@ class TwinRobot:
         """Upload the control script again (ur_rtde reuploadScript): program PLAYING, gain
         scaling 0.5, damping 0.025, no watchdog, force mode off, any motion braked. False
         while closed or protective-stopped (unlock first)."""
+        self._settle()
         if not self._connected:
             return self._refuse("reupload_script: not connected (closed)")
         if self._safety is not SafetyMode.NORMAL:
@@ -365,6 +412,7 @@ class TwinRobot:
 
     def trigger_protective_stop(self) -> bool:
         """Protective-stop the robot (ur_rtde triggerProtectiveStop; a test hook)."""
+        self._settle()
         if not self._connected:
             return self._refuse("trigger_protective_stop: not connected (closed)")
         self._stop_program("protective stop triggered", protective=True)
@@ -374,6 +422,7 @@ class TwinRobot:
         """Release a protective stop (dashboard ``unlock protective stop``); allowed
         ``protective_stop_unlock_delay_s`` after it. The program stays stopped: call
         :meth:`reupload_script` next. True (no-op) when not protective-stopped."""
+        self._settle()
         if self._safety is not SafetyMode.PROTECTIVE_STOP:
             return True
         wait = self._params.protective_stop_unlock_delay_s
@@ -427,14 +476,7 @@ class TwinRobot:
     def speed_l(self, twist_base: FloatArray, acceleration: float, time_s: float) -> bool:
         """Ramp the TCP to ``twist_base`` (6,) [m/s, rad/s], base axes, at ``acceleration``
         [m/s², (0, 150]]; after ``time_s`` [s] (> 0) decelerate to rest, 0 = keep it."""
-        twist = as_array(twist_base, (6,), "twist_base")
-        accel = _acceleration(acceleration, "acceleration")
-        duration = as_float(time_s, "time_s", low=0.0)
-        if not self._accept_motion("speed_l"):
-            return False
-        self._mode, self._target, self._accel = _Mode.SPEED, twist, accel
-        self._deadline = float(self._d.time) + duration if duration > 0.0 else math.inf
-        return True
+        return self._deferrable(validate_command("speed_l", (twist_base, acceleration, time_s)))
 
     def servo_l(
         self,
@@ -446,18 +488,8 @@ class TwinRobot:
         gain: float,
     ) -> bool:
         """Servo the TCP toward ``ur_pose`` (6,) (module docstring: a simple emulation)."""
-        goal = frames.ur_pose_to_matrix(ur_pose, "ur_pose")
-        as_float(speed, "speed", low=0.0)
-        as_float(acceleration, "acceleration", low=0.0)
-        duration = as_float(time_s, "time_s", low=0.0)
-        low, high = SERVO_LOOKAHEAD_RANGE_S
-        lookahead = as_float(lookahead_s, "lookahead_s", low=low, high=high)
-        as_float(gain, "gain", low=SERVO_GAIN_RANGE[0], high=SERVO_GAIN_RANGE[1])
-        if not self._accept_motion("servo_l"):
-            return False
-        self._mode, self._servo_goal = _Mode.SERVO, goal
-        self._servo_tau = max(duration, lookahead, self._dt)
-        return True
+        args = (ur_pose, speed, acceleration, time_s, lookahead_s, gain)
+        return self._deferrable(validate_command("servo_l", args))
 
     def force_mode(
         self,
@@ -468,23 +500,89 @@ class TwinRobot:
         limits: FloatArray,
     ) -> bool:
         """Enter or update force mode (module docstring); only type 2 is emulated."""
-        pose, chosen, command, bounds = _vectors6(
-            (task_frame, selection, wrench, limits), ("task_frame", "selection", "wrench", "limits")
+        args = (task_frame, selection, wrench, force_type, limits)
+        return self._deferrable(validate_command("force_mode", args))
+
+    def kick_watchdog(self) -> bool:
+        """Tell the watchdog the controller is alive."""
+        return self._deferrable(Deferred("kick_watchdog", ()))
+
+    def force_mode_set_damping(self, damping: float) -> bool:
+        """Set the force-mode damping, UR's range [0, 1]; outside it: False (last_error)."""
+        return self._deferrable(validate_command("force_mode_set_damping", (damping,)))
+
+    def force_mode_set_gain_scaling(self, scaling: float) -> bool:
+        """Set the force-mode gain scaling, UR's range [0, 2]; outside it: False (last_error)."""
+        return self._deferrable(validate_command("force_mode_set_gain_scaling", (scaling,)))
+
+    def zero_ft_sensor(self) -> bool:
+        """Subtract the present F/T reading from later ones (do it out of contact)."""
+        return self._deferrable(Deferred("zero_ft_sensor", ()))
+
+    def set_watchdog(self, min_frequency_hz: float) -> bool:
+        """Stop the program if simulated time passes ``1/f`` [s] without a command or kick."""
+        return self._deferrable(validate_command("set_watchdog", (min_frequency_hz,)))
+
+    def script_state(self) -> ScriptState:
+        """What decides, when a command is called, whether the program accepts it."""
+        return ScriptState(
+            self._connected, self._safety, self._runtime, self._stop_reason, self._force is not None
         )
-        axes = tuple(chosen.tolist())
-        if not _BINARY.issuperset(axes):
-            raise InvalidInput(f"selection must hold only 0 and 1, got {list(axes)}")
-        if min(bounds.tolist()) < 0.0:
-            raise InvalidInput(f"limits must be ≥ 0, got {bounds.tolist()}")
-        if isinstance(force_type, bool) or not isinstance(force_type, int | np.integer):
-            raise InvalidInput(f"force_type must be an integer, got {force_type!r}")
-        if not self._accept("force_mode"):
-            return False
-        if force_type != 2:
-            return self._refuse(
-                f"force_mode: type {force_type} is not emulated by the twin (only type 2, "
-                "frame not transformed)"
-            )
+
+    def apply_deferred(self, command: Deferred) -> None:
+        """Apply a command accepted earlier (``command_latency_periods``, or the pipelined
+        twin's process) if the program still accepts it now: kick the watchdog and apply;
+        else drop it, the reason in :attr:`last_error`."""
+        reason = _state_refusal(command.command, self.script_state())
+        if reason is None:
+            self._last_kick = float(self._d.time)
+            self._apply(command)
+        else:
+            self._last_error = f"{command.command} dropped before it took effect: {reason}"
+
+    def _deferrable(self, command: Deferred) -> bool:
+        """A deferrable command, validated: refused now, applied now (latency 0), or queued."""
+        reason = command_refusal(command, self.script_state())
+        if reason is not None:
+            return self._refuse(reason)
+        if self._latency:
+            self._issued.append(command)
+        else:
+            self._last_kick = float(self._d.time)
+            self._apply(command)
+        return True
+
+    def _apply(self, command: Deferred) -> None:
+        name, args = command.command, command.args
+        if name == "force_mode":
+            self._apply_force_mode(*args)
+        elif name == "speed_l":
+            twist, accel, duration = args
+            self._mode, self._target, self._accel = _Mode.SPEED, twist, accel
+            self._deadline = float(self._d.time) + duration if duration > 0.0 else math.inf
+        elif name == "servo_l":
+            goal, duration, lookahead = args
+            self._mode, self._servo_goal = _Mode.SERVO, goal
+            self._servo_tau = max(duration, lookahead, self._dt)
+        elif name == "force_mode_set_damping":
+            self._set_damping(args[0])
+        elif name == "force_mode_set_gain_scaling":
+            self._gain = float(args[0])
+            self._drive = self._gain * self._input
+        elif name == "zero_ft_sensor":
+            self._sensor.zero()
+        elif name == "set_watchdog":
+            self._watchdog_s = 1.0 / args[0]
+        # kick_watchdog: the kick is all it does
+
+    def _apply_force_mode(
+        self,
+        pose: FloatArray,
+        axes: tuple[float, ...],
+        command: FloatArray,
+        bounds: FloatArray,
+        force_type: int,
+    ) -> None:
         R_task = frames.rotvec_to_matrix(pose[3:])
         held = self._held_axes.get(axes)
         if held is None:  # the held axes of each selection, computed once
@@ -507,11 +605,6 @@ class TwinRobot:
             self._force, self._mode = state, _Mode.FORCE
         state.R_task, state.wrench = R_task, command
         state.limits, state.negative_limits = bounds, -bounds
-        return True
-
-    def kick_watchdog(self) -> bool:
-        """Tell the watchdog the controller is alive."""
-        return self._accept("kick_watchdog")
 
     # ------------------------------------------------------------------ blocking commands
 
@@ -521,6 +614,7 @@ class TwinRobot:
         goal = frames.ur_pose_to_matrix(ur_pose, "ur_pose")
         v = as_float(speed, "speed", low=0.0, high=MAX_TOOL_SPEED, low_open=True)
         a = _acceleration(acceleration, "acceleration")
+        self._settle()
         if not self._accept_motion("move_l"):
             return False
         if self._mode is not _Mode.IDLE and not self._run_brake(a):
@@ -561,38 +655,11 @@ class TwinRobot:
 
     def force_mode_stop(self) -> bool:
         """Leave force mode and brake at ``force_mode_stop_deceleration`` (blocking)."""
+        self._settle()
         if not self._accept("force_mode_stop"):
             return False
         self._force = None
         return self._run_brake(self._params.force_mode_stop_deceleration)
-
-    def force_mode_set_damping(self, damping: float) -> bool:
-        """Set the force-mode damping, UR's range [0, 1]; outside it: False (last_error)."""
-        value = as_float(damping, "damping")
-        if not self._accept("force_mode_set_damping"):
-            return False
-        if not 0.0 <= value <= 1.0:
-            return self._refuse(f"force_mode_set_damping: {value:g} is outside [0, 1]")
-        self._set_damping(value)
-        return True
-
-    def force_mode_set_gain_scaling(self, scaling: float) -> bool:
-        """Set the force-mode gain scaling, UR's range [0, 2]; outside it: False (last_error)."""
-        value = as_float(scaling, "scaling")
-        if not self._accept("force_mode_set_gain_scaling"):
-            return False
-        if not 0.0 <= value <= 2.0:
-            return self._refuse(f"force_mode_set_gain_scaling: {value:g} is outside [0, 2]")
-        self._gain = value
-        self._drive = value * self._input
-        return True
-
-    def zero_ft_sensor(self) -> bool:
-        """Subtract the present F/T reading from later ones (do it out of contact)."""
-        if not self._accept("zero_ft_sensor"):
-            return False
-        self._sensor.zero()
-        return True
 
     def speed_stop(self, deceleration: float) -> bool:
         """Brake any motion to rest at ``deceleration`` [m/s², rad/s²] (blocking); ends force
@@ -602,14 +669,6 @@ class TwinRobot:
     def stop_l(self, deceleration: float) -> bool:
         """As :meth:`speed_stop` (stopL)."""
         return self._stop_command("stop_l", deceleration)
-
-    def set_watchdog(self, min_frequency_hz: float) -> bool:
-        """Stop the program if simulated time passes ``1/f`` [s] without a command or kick."""
-        frequency = as_float(min_frequency_hz, "min_frequency_hz", low=0.0, low_open=True)
-        if not self._accept("set_watchdog"):
-            return False
-        self._watchdog_s = 1.0 / frequency
-        return True
 
     # ------------------------------------------------------------------ the period
 
@@ -627,6 +686,7 @@ class TwinRobot:
         """End force mode, brake any motion to rest (running periods), disconnect; idempotent."""
         if not self._connected:
             return
+        self._settle()
         self._force = None
         if self._mode is not _Mode.IDLE:
             self._run_brake(self._params.brake_deceleration)
@@ -658,15 +718,10 @@ class TwinRobot:
         return False
 
     def _accept(self, command: str) -> bool:
-        """Whether a command may run now; kicks the watchdog when it may."""
-        if not self._connected:
-            return self._refuse(f"{command}: not connected (closed)")
-        if self._safety is not SafetyMode.NORMAL:
-            return self._refuse(f"{command}: {self._safety.name} ({self._stop_reason})")
-        if self._runtime is not RuntimeState.PLAYING:
-            return self._refuse(
-                f"{command}: the program is not running ({self._stop_reason}); reupload_script"
-            )
+        """Whether a command that acts now may run; kicks the watchdog when it may."""
+        reason = _state_refusal(command, self.script_state(), motion=False)
+        if reason is not None:
+            return self._refuse(reason)
         self._last_kick = float(self._d.time)
         return True
 
@@ -677,8 +732,23 @@ class TwinRobot:
             return self._refuse(f"{command}: force mode is active (call force_mode_stop first)")
         return True
 
+    def _settle(self) -> None:
+        """Before a command that acts at once, with latency 1: the period in flight runs (with
+        the commands due at its start), then this cycle's commands are applied, as the UR
+        applies them at the tick before a command sent after them."""
+        if self._latency:
+            self._advance()
+            due, self._due = self._due, []
+            for command in due:
+                self.apply_deferred(command)
+
+    def _drop_commands(self) -> None:
+        """Forget the commands not yet applied (a stop of the program)."""
+        self._issued, self._due = [], []
+
     def _stop_command(self, command: str, deceleration: float) -> bool:
         decel = _acceleration(deceleration, "deceleration")
+        self._settle()
         if not self._accept(command):
             return False
         self._force = None
@@ -708,6 +778,7 @@ class TwinRobot:
         """A safety or watchdog stop: program STOPPED, force mode off, brake."""
         self._last_error = self._stop_reason = reason
         self._runtime = RuntimeState.STOPPED
+        self._drop_commands()
         if protective:
             self._safety = SafetyMode.PROTECTIVE_STOP
             self._t_protective = float(self._d.time)
@@ -724,7 +795,12 @@ class TwinRobot:
         )
 
     def _advance(self) -> None:
-        """One control period: controller update, the physics steps, the state refresh."""
+        """One control period: the commands due, controller update, the physics steps, the
+        state refresh."""
+        if self._latency:
+            due, self._due, self._issued = self._due, self._issued, []
+            for command in due:
+                self.apply_deferred(command)
         self._control()
         m, d, h = self._m, self._d, self._h
         qd = self._qd_ref
@@ -906,3 +982,85 @@ def _vectors6(values: tuple[FloatArray, ...], names: tuple[str, ...]) -> FloatAr
     if stacked is None or stacked.shape != (len(values), 6) or not all_finite(stacked):
         stacked = np.stack([as_array(v, (6,), n) for v, n in zip(values, names, strict=True)])
     return stacked
+
+
+def validate_command(command: str, args: tuple[Any, ...]) -> Deferred:
+    """The :class:`Deferred` of a deferrable command with its arguments as the Robot method
+    takes them, validated and converted (what :meth:`TwinRobot._apply` reads).
+
+    Raises:
+        InvalidInput: a malformed argument (the message names it and what is allowed), or
+            a command not in :data:`DEFERRED_COMMANDS`.
+    """
+    if command == "speed_l":
+        twist_base, acceleration, time_s = args
+        twist = as_array(twist_base, (6,), "twist_base")
+        accel = _acceleration(acceleration, "acceleration")
+        return Deferred(command, (twist, accel, as_float(time_s, "time_s", low=0.0)))
+    if command == "servo_l":
+        ur_pose, speed, acceleration, time_s, lookahead_s, gain = args
+        goal = frames.ur_pose_to_matrix(ur_pose, "ur_pose")
+        as_float(speed, "speed", low=0.0)
+        as_float(acceleration, "acceleration", low=0.0)
+        duration = as_float(time_s, "time_s", low=0.0)
+        low, high = SERVO_LOOKAHEAD_RANGE_S
+        lookahead = as_float(lookahead_s, "lookahead_s", low=low, high=high)
+        as_float(gain, "gain", low=SERVO_GAIN_RANGE[0], high=SERVO_GAIN_RANGE[1])
+        return Deferred(command, (goal, duration, lookahead))
+    if command == "force_mode":
+        task_frame, selection, wrench, force_type, limits = args
+        pose, chosen, target, bounds = _vectors6(
+            (task_frame, selection, wrench, limits), ("task_frame", "selection", "wrench", "limits")
+        )
+        axes = tuple(chosen.tolist())
+        if not _BINARY.issuperset(axes):
+            raise InvalidInput(f"selection must hold only 0 and 1, got {list(axes)}")
+        if min(bounds.tolist()) < 0.0:
+            raise InvalidInput(f"limits must be ≥ 0, got {bounds.tolist()}")
+        if isinstance(force_type, bool) or not isinstance(force_type, int | np.integer):
+            raise InvalidInput(f"force_type must be an integer, got {force_type!r}")
+        return Deferred(command, (pose, axes, target, bounds, int(force_type)))
+    if command == "force_mode_set_damping":
+        return Deferred(command, (as_float(args[0], "damping"),))
+    if command == "force_mode_set_gain_scaling":
+        return Deferred(command, (as_float(args[0], "scaling"),))
+    if command == "set_watchdog":
+        frequency = as_float(args[0], "min_frequency_hz", low=0.0, low_open=True)
+        return Deferred(command, (frequency,))
+    if command in ("kick_watchdog", "zero_ft_sensor"):
+        return Deferred(command, ())
+    raise InvalidInput(f"{command!r} is not deferrable; allowed: {', '.join(DEFERRED_COMMANDS)}")
+
+
+def command_refusal(command: Deferred, state: ScriptState) -> str | None:
+    """Why the program refuses ``command`` when it is called in ``state`` (the message of
+    :attr:`TwinRobot.last_error`), or None when it accepts it."""
+    name, args = command.command, command.args
+    reason = _state_refusal(name, state)
+    if reason is not None:
+        return reason
+    if name == "force_mode" and args[4] != 2:
+        return (
+            f"force_mode: type {args[4]} is not emulated by the twin (only type 2, "
+            "frame not transformed)"
+        )
+    if name == "force_mode_set_damping" and not 0.0 <= args[0] <= 1.0:
+        return f"force_mode_set_damping: {args[0]:g} is outside [0, 1]"
+    if name == "force_mode_set_gain_scaling" and not 0.0 <= args[0] <= 2.0:
+        return f"force_mode_set_gain_scaling: {args[0]:g} is outside [0, 2]"
+    return None
+
+
+def _state_refusal(command: str, state: ScriptState, *, motion: bool | None = None) -> str | None:
+    """The program's refusal of ``command`` in ``state``: closed, stopped by safety, not
+    running, or (a motion command: speed_l, servo_l) force mode active; None if it runs."""
+    if not state.connected:
+        return f"{command}: not connected (closed)"
+    if state.safety is not SafetyMode.NORMAL:
+        return f"{command}: {state.safety.name} ({state.stop_reason})"
+    if state.runtime is not RuntimeState.PLAYING:
+        return f"{command}: the program is not running ({state.stop_reason}); reupload_script"
+    is_motion = command in ("speed_l", "servo_l") if motion is None else motion
+    if is_motion and state.in_force_mode:
+        return f"{command}: force mode is active (call force_mode_stop first)"
+    return None

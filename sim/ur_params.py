@@ -85,6 +85,12 @@ class URControllerParams:
             commonly set (a configured value, not a fixed UR constant).
         protective_stop_unlock_delay_s: a protective stop can be unlocked only this long [s]
             after it happened; 5 s (UR dashboard server ``unlock protective stop``).
+        command_latency_periods: 0 or 1. 0 (default, the twin the paper's experiments
+            were identified on): a command computed from the state at the start of a period
+            drives that period. 1: the UR's RTDE timing, where the controller applies a
+            command at the tick after the state it was computed from, so the period in
+            flight still follows the previous command (``sim.ur`` module docstring;
+            docs/twin.md measures what it changes).
         ft: the wrist F/T sensor's error model.
 
     Raises:
@@ -108,6 +114,7 @@ class URControllerParams:
     hold_time_constant_s: float = 0.02
     protective_force_limit_n: float = 150.0
     protective_stop_unlock_delay_s: float = 5.0
+    command_latency_periods: int = 0
     ft: FTSensorParams = field(default_factory=FTSensorParams)
 
     def __post_init__(self) -> None:
@@ -131,6 +138,11 @@ class URControllerParams:
         ):
             float_field(self, name, low=0.0, low_open=True)
         float_field(self, "protective_stop_unlock_delay_s", low=0.0)
+        latency = self.command_latency_periods
+        if isinstance(latency, bool) or latency not in (0, 1):
+            raise InvalidInput(
+                f"URControllerParams.command_latency_periods must be 0 or 1, got {latency!r}"
+            )
         if not isinstance(self.ft, FTSensorParams):
             raise InvalidInput(
                 f"URControllerParams.ft must be an FTSensorParams, got {type(self.ft).__name__}"

@@ -68,5 +68,16 @@ def test_bench_twin_prints_the_issue_keys(tmp_path, capsys):
     report = json.loads(capsys.readouterr().out)
     assert json.loads(out.read_text()) == report
     assert report["paper_wall_s"] is None
-    for key in ("rtf", "step_us_p50", "controller_us_p50"):
+    for key in ("rtf", "rtf_in_process", "step_us_p50", "controller_us_p50"):
         assert report[key] > 0
+    assert report["rtf"] == report["pipelined"]["rtf_contact"]
+    assert report["rtf_in_process"] == report["in_process"]["rtf_contact"]
+    assert report["pipelined"]["end"] == report["in_process"]["end"] == "contact"
+
+
+def test_experiment_paper_allows_a_command_latency_of_0_or_1_only(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["experiment", "paper", "--out", str(tmp_path / "o"), "--command-latency", "2"])
+    assert exit_info.value.code == 2
+    assert "invalid choice: 2 (choose from 0, 1)" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()

@@ -19,6 +19,7 @@ from control.tracker.protocol import ToolStatus
 from sim import experiments as ex
 from sim import paper
 from sim.twin import Twin, TwinParams
+from sim.ur_params import URControllerParams
 
 REQUIRED = {
     "e0_mm",
@@ -47,6 +48,17 @@ E5_EXTRA = {
 @pytest.fixture(scope="module")
 def quick_paper() -> paper.PaperResult:
     return paper.run_paper(paper.PaperConfig.of(quick=True, seed=0))
+
+
+def _paper_twins_ur(config: paper.PaperConfig) -> list[URControllerParams]:
+    return [case.twin.ur for runs in paper.runs(config).values() for case in runs.values()]
+
+
+def test_a_paper_run_with_command_latency_sets_it_in_every_twin_and_only_then():
+    late = _paper_twins_ur(paper.PaperConfig.of(quick=True, seed=0, command_latency_periods=1))
+    assert len(late) == 14
+    assert {ur.command_latency_periods for ur in late} == {1}
+    assert set(_paper_twins_ur(paper.PaperConfig())) == {URControllerParams()}
 
 
 def test_quick_paper_reproduces_e3_figures_and_e1_ordering(quick_paper):

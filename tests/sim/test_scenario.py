@@ -251,6 +251,8 @@ bias_torque_nm = 0.2
 drift_force_n_per_s = 0.02
 drift_torque_nm_per_s = 0.001
 payload_mass_error_kg = 0.1
+[robot]
+command_latency_periods = 1
 [scalp]
 timeconst_s = 0.05
 dampratio = 0.8
@@ -299,6 +301,7 @@ def test_every_key_reaches_its_field_in_si_units() -> None:
     assert (ft.bias_force_n, ft.bias_torque_nm) == (2.0, 0.2)
     assert (ft.drift_force_n_per_s, ft.drift_torque_nm_per_s) == (0.02, 0.001)
     assert ft.payload_mass_error_kg == 0.1
+    assert twin.ur.command_latency_periods == 1
     physics = twin.scene.physics
     assert physics.contact_solref == (0.05, 0.8)
     assert physics.friction == (0.9, *TwinParams().scene.physics.friction[1:])
@@ -406,6 +409,12 @@ MALFORMED = [
     ("force above the cap", "[force]\nf_high_n = 45", "force.f_high_n", ["[2, 40] N", "45"]),
     ("tracker negative", "[tracker]\nlatency_ms = -1", "tracker.latency_ms", ["[0, 200] ms"]),
     ("ft too noisy", "[ft]\nnoise_force_n = 11", "ft.noise_force_n", ["[0, 10] N"]),
+    (
+        "latency not whole",
+        "[robot]\ncommand_latency_periods = 1.5",
+        "robot.command_latency_periods",
+        ["integer in [0, 1]", "1.5"],
+    ),
     ("soft beyond MuJoCo", "[scalp]\ntimeconst_s = 0.001", "scalp.timeconst_s", ["[0.002, 1] s"]),
     ("friction zero", "[scalp]\nfriction = 0", "scalp.friction", ["[0.01, 2]"]),
     (
@@ -679,6 +688,7 @@ NUMERIC_KEYS: list[tuple[str, str, dict[str, Any]]] = [
     ("ft", "drift_force_n_per_s", {}),
     ("ft", "drift_torque_nm_per_s", {}),
     ("ft", "payload_mass_error_kg", {}),
+    ("robot", "command_latency_periods", {}),
     ("scalp", "timeconst_s", {}),
     ("scalp", "dampratio", {}),
     ("scalp", "friction", {}),

@@ -488,6 +488,77 @@ def test_same_seed_gives_the_same_force_readings():
     assert not np.array_equal(sequence(7), sequence(8))
 
 
+# ----------------------------------------------------------------------------- command latency
+
+
+def _command(pose: np.ndarray, n: int) -> tuple[str, tuple]:
+    """Cycle ``n`` of a realtime command sequence, from the TCP pose ``pose`` (6,): speed_l
+    with a changing twist, then servo_l toward a pose offset from it, then force mode in free
+    space in its frame; the TwinRobot method and its arguments."""
+    if n < 60:
+        twist = np.array([0.03 * math.sin(0.1 * n), 0.02, -0.01 * math.cos(0.07 * n), 0, 0, 0.1])
+        return "speed_l", (twist, 1.0, 0.0)
+    if n < 100:
+        goal = pose + np.array([0.002, -0.001, 0.001, 0.0, 0.0, 0.0])
+        return "servo_l", (goal, 0.0, 0.0, CONTROL_PERIOD_S, 0.1, 300.0)
+    wrench = np.array([0.0, 2.0 + 0.05 * (n - 100), 3.0, 0.0, 0.0, 0.0])
+    return "force_mode", (pose, PAPER_SELECTION, wrench, 2, PAPER_LIMITS)
+
+
+def test_with_latency_one_each_command_drives_the_period_after_the_one_it_drives_by_default():
+    """L = 1 is L = 0 with every command sent one cycle later: the same trajectory, bit for
+    bit, with one idle period first (each command computed once, from the late robot's
+    state when it sends it)."""
+    prompt = robot_at_home(URControllerParams(command_latency_periods=0), seed=3)
+    late = robot_at_home(URControllerParams(command_latency_periods=1), seed=3)
+    run(prompt, 1)
+    for n in range(150):
+        method, args = _command(late.tcp_pose(), n)
+        assert getattr(late, method)(*args)
+        run(late, 1)
+        np.testing.assert_array_equal(late.tcp_pose(), prompt.tcp_pose())
+        np.testing.assert_array_equal(late.tcp_force(), prompt.tcp_force())
+        assert getattr(prompt, method)(*args)
+        run(prompt, 1)
+    assert late.in_force_mode and np.linalg.norm(late.tcp_speed()[:3]) > 1e-3
+    assert no_warnings(late)
+
+
+def test_with_latency_a_command_is_validated_and_accepted_or_refused_when_called():
+    robot = robot_at_home(URControllerParams(command_latency_periods=1))
+    with pytest.raises(InvalidInput, match="twist_base"):
+        robot.speed_l(np.array([0.0, math.nan, 0.0, 0.0, 0.0, 0.0]), 1.0, 0.0)
+    assert robot.trigger_protective_stop()
+    assert not robot.speed_l(np.zeros(6), 1.0, 0.0)
+    assert "PROTECTIVE_STOP" in robot.last_error
+
+
+def test_a_stop_applies_the_commands_in_flight_first_and_a_reupload_drops_them():
+    for stop in (
+        lambda r: r.stop_l(2.0),
+        lambda r: r.speed_stop(2.0),
+        ur.TwinRobot.reupload_script,
+    ):
+        robot = robot_at_home(URControllerParams(command_latency_periods=1))
+        assert robot.speed_l(np.array([0.05, 0.0, 0.0, 0.0, 0.0, 0.0]), 1.0, 0.0)
+        assert stop(robot)
+        run(robot, 20)  # a command left in flight would start the arm here
+        assert np.linalg.norm(robot.tcp_speed()) < 1e-6, robot.last_error
+
+
+def test_a_command_the_program_no_longer_accepts_when_due_is_dropped_with_the_reason():
+    robot = robot_at_home(URControllerParams(command_latency_periods=1))
+    assert robot.force_mode(robot.tcp_pose(), PAPER_SELECTION, np.zeros(6), 2, PAPER_LIMITS)
+    # Accepted when called (force mode not active yet), refused once force mode took effect.
+    assert robot.speed_l(np.array([0.05, 0.0, 0.0, 0.0, 0.0, 0.0]), 1.0, 0.0)
+    run(robot, 2)
+    assert robot.in_force_mode
+    assert robot.last_error == (
+        "speed_l dropped before it took effect: speed_l: force mode is active (call "
+        "force_mode_stop first)"
+    )
+
+
 # ----------------------------------------------------------------------------- safety, script
 
 
@@ -603,6 +674,12 @@ def test_malformed_commands_raise_invalid_input(call, match):
         (lambda: URControllerParams(virtual_mass_kg=-1.0), "virtual_mass_kg"),
         (lambda: URControllerParams(joint_speed_limit=10.0), "joint_speed_limit"),
         (lambda: URControllerParams(ft="sensor"), "ft must be an FTSensorParams"),
+        (
+            lambda: URControllerParams(command_latency_periods=2),
+            "command_latency_periods must be 0 or 1, got 2",
+        ),
+        (lambda: URControllerParams(command_latency_periods=0.5), "got 0.5"),  # type: ignore[arg-type]
+        (lambda: URControllerParams(command_latency_periods=True), "got True"),
         (lambda: FTSensorParams(noise_force_n=-0.1), "noise_force_n"),
         (lambda: FTSensorParams(bias_torque_nm=math.inf), "bias_torque_nm must be finite"),
         (
