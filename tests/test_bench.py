@@ -25,15 +25,17 @@ def test_control_step_benchmark_prints_percentiles(capsys):
         assert 0 < report[piece]["p50_us"] <= report[piece]["max_us"]
 
 
-def test_twin_benchmark_reaches_force_control_and_prints_its_figures(capsys):
+def test_twin_benchmark_reaches_force_control_on_both_twins_and_prints_their_figures(capsys):
     from bench import twin
 
     twin.main(["--contact-s", "0.2"])
-    report = json.loads(capsys.readouterr().out)
-    assert report["end"] == "contact"
-    assert report["contact_cycles"] >= 90
-    for key in ("rtf_contact", "twin_us_p50", "controller_us_p50", "rtf_run"):
-        assert report[key] > 0
+    both = json.loads(capsys.readouterr().out)
+    assert set(both) == {"in_process", "pipelined"}
+    for report in both.values():
+        assert report["end"] == "contact"
+        assert report["contact_cycles"] >= 90
+        for key in ("rtf_contact", "twin_us_p50", "controller_us_p50", "rtf_run"):
+            assert report[key] > 0
 
 
 def test_loop_benchmark_runs_the_worker_and_prints_its_figures(capsys, tmp_path):
