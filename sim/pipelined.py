@@ -104,8 +104,9 @@ class TwinProcessError(RuntimeError):
 
 
 def _spin(ready: Any, deadline_s: float, alive: Any, what: str) -> None:
-    """Spin until ``ready()``; yield the CPU after 2 ms of spinning; raise TwinProcessError
-    when ``alive()`` is false or ``deadline_s`` (monotonic) passes."""
+    """Spin until ``ready()``, yielding the CPU more and more after 2 ms of spinning (an idle
+    side costs little); raise TwinProcessError when ``alive()`` is false or ``deadline_s``
+    (monotonic) passes."""
     spins = 0
     started = time.monotonic()
     while not ready():
@@ -116,8 +117,9 @@ def _spin(ready: Any, deadline_s: float, alive: Any, what: str) -> None:
                 raise TwinProcessError(f"the twin's process ended while {what}")
             if now > deadline_s:
                 raise TwinProcessError(f"the twin's process did not answer in time ({what})")
-            if now - started > 0.002:
-                time.sleep(0.0001 if now - started > 0.05 else 0.0)
+            waited = now - started
+            if waited > 0.002:  # a long wait (a blocking command, an idle caller): yield
+                time.sleep(0.0 if waited < 0.05 else (0.0001 if waited < 1.0 else 0.001))
 
 
 class _Block:
@@ -531,7 +533,10 @@ class PipelinedTwin:
 
 
 def _cleanup(process: subprocess.Popen[bytes], block: _Block) -> None:
-    """End the twin's process and unmap the block (close(), or this side collected)."""
+    """End the twin's process and unmap the block (after close(), the process has ended or
+    is ending; collected or at exit unclosed, it is terminated: it holds nothing else)."""
+    if block.header[_CHILD] != _CHILD_ENDED and process.poll() is None:
+        process.terminate()
     try:
         process.wait(timeout=5.0)
     except subprocess.TimeoutExpired:

@@ -735,8 +735,9 @@ class TwinRobot:
     def _settle(self) -> None:
         """Before a command that acts at once, with latency 1: the period in flight runs (with
         the commands due at its start), then this cycle's commands are applied, as the UR
-        applies them at the tick before a command sent after them."""
-        if self._latency:
+        applies them at the tick before a command sent after them. A closed robot runs no
+        period."""
+        if self._latency and self._connected:
             self._advance()
             due, self._due = self._due, []
             for command in due:

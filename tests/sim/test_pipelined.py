@@ -9,6 +9,7 @@ Frames and units as tests/sim/test_ur.py (base, m, rad, s, N).
 from __future__ import annotations
 
 import dataclasses
+import gc
 import os
 import signal
 import time
@@ -107,6 +108,15 @@ def test_a_function_that_fails_in_the_twins_process_raises_here_and_the_twin_goe
         twin.run_periods(3)
         assert twin.robot.init_period() == pytest.approx(3 * 0.002)
         assert twin.call(ground_truth_setup, "F3").sphere_radius > 0.05
+
+
+def test_a_pipelined_twin_left_unclosed_ends_its_process_when_collected():
+    twin = PipelinedTwin(LATE)
+    process = twin._process
+    twin.run_periods(2)
+    del twin
+    gc.collect()
+    assert process.wait(timeout=5.0) == -signal.SIGTERM
 
 
 def test_only_the_timing_it_has_is_accepted():

@@ -546,6 +546,15 @@ def test_a_stop_applies_the_commands_in_flight_first_and_a_reupload_drops_them()
         assert np.linalg.norm(robot.tcp_speed()) < 1e-6, robot.last_error
 
 
+def test_with_latency_a_closed_robot_runs_no_period_for_a_refused_command():
+    robot = robot_at_home(URControllerParams(command_latency_periods=1))
+    robot.close()
+    t = robot.init_period()
+    assert not robot.stop_l(1.0)
+    assert not robot.reupload_script()
+    assert robot.init_period() == t
+
+
 def test_a_command_the_program_no_longer_accepts_when_due_is_dropped_with_the_reason():
     robot = robot_at_home(URControllerParams(command_latency_periods=1))
     assert robot.force_mode(robot.tcp_pose(), PAPER_SELECTION, np.zeros(6), 2, PAPER_LIMITS)
