@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +39,7 @@ from control.robot.protocol import Robot
 from control.tracker.protocol import Tracker
 from sim.experiments import ground_truth_setup
 from sim.pipelined import PipelinedTwin
-from sim.twin import Twin, TwinParams
+from sim.twin import Twin
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -65,14 +64,12 @@ def measure(contact_s: float, *, pipelined: bool = False) -> dict[str, Any]:
         twin = Twin()
         twin.run_periods(20)
         return _measure(twin.robot, twin.tracker, ground_truth_setup(twin), contact_s)
-    late = replace(TwinParams(), ur=replace(TwinParams().ur, command_latency_periods=1))
-    with PipelinedTwin(late) as pipe:
+    with PipelinedTwin() as pipe:  # the standard scene with latency 1, the timing it has
         pipe.run_periods(20)
         return _measure(pipe.robot, pipe.tracker, pipe.call(ground_truth_setup), contact_s)
 
 
 def _measure(robot: Robot, tracker: Tracker, setup: ctl.Setup, contact_s: float) -> dict[str, Any]:
-
     twin_ns: list[int] = []
     wait_period = robot.wait_period
 

@@ -19,12 +19,13 @@ Commands (the same semantics as ``sim.ur.TwinRobot`` with latency 1):
   in the twin's process after the commands sent before it; its result (or its InvalidInput)
   comes back.
 
-Hand-off: one shared-memory block. The twin's process writes each period's state into one
-of two slots (by period parity) and its index last; this process writes one message at a
-time (the cycle's commands, or a command to run now) and its sequence number last, and waits
-for the other side by spinning on those numbers (a round trip costs well under a
-microsecond on this VM, docs/twin.md "Speed"). The protocol relies on x86-64's total store
-order: on another architecture :class:`PipelinedTwin` refuses to start.
+Hand-off: one shared block, a memory file (``memfd``) both processes map. The twin's
+process writes each period's state into one of two slots (by period parity) and its index
+last; this process writes one message at a time (the cycle's commands, or a command to run
+now) and its sequence number last, and waits for the other side by spinning on those
+numbers (a round trip costs well under a microsecond on this VM, docs/twin.md "Speed"). The
+protocol relies on x86-64's total store order: on another architecture
+:class:`PipelinedTwin` refuses to start.
 
 Failure: a twin process that dies, raises or stops answering for ``timeout_s`` is reported as
 :class:`TwinProcessError`; :meth:`PipelinedTwin.close` (also on garbage collection) ends the
@@ -80,21 +81,6 @@ _OFF_EXTRAS = _OFF_STATE + 2 * 8 * _STATE
 _OFF_MESSAGE = _OFF_EXTRAS + 2 * _EXTRAS_BYTES
 _OFF_REPLY = _OFF_MESSAGE + _MESSAGE_BYTES
 _SIZE = _OFF_REPLY + _REPLY_BYTES
-
-_SYNC_COMMANDS = frozenset(
-    {
-        "move_l",
-        "force_mode_stop",
-        "speed_stop",
-        "stop_l",
-        "reupload_script",
-        "trigger_protective_stop",
-        "unlock_protective_stop",
-        "close",
-    }
-)
-"""The commands that run at once in the twin's process (after the period in flight)."""
-
 
 T = TypeVar("T")
 
@@ -251,11 +237,11 @@ class _TwinSide:
             for command in commands:
                 robot.apply_deferred(command)
             try:
-                result = getattr(robot, name)(*args)
-            except InvalidInput as exc:
-                result = exc
+                answer = ("ok", getattr(robot, name)(*args))
+            except InvalidInput as exc:  # a malformed argument: raised in the caller
+                answer = ("raised", exc)
             self.publish()
-            _reply(self.block, seq, ("ok", result))
+            _reply(self.block, seq, answer)
             batch, eager = [], False
             if name == "close":
                 header[_CHILD] = _CHILD_ENDED
@@ -467,11 +453,10 @@ class PipelinedTwin:
 
     def _sync(self, name: str, args: tuple[Any, ...]) -> Any:
         """Run a command at once in the twin (after the period in flight); its result."""
-        result = self._await_reply(self._send("sync", name, args), f"running {name}")
-        self._take_latest()
-        if isinstance(result, InvalidInput):
-            raise result
-        return result
+        try:
+            return self._await_reply(self._send("sync", name, args), f"running {name}")
+        finally:
+            self._take_latest()
 
     def _cycle(self) -> None:
         """The cycle's commands go; wait for the state at the end of the period in flight."""

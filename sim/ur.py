@@ -555,7 +555,7 @@ class TwinRobot:
     def _apply(self, command: Deferred) -> None:
         name, args = command.command, command.args
         if name == "force_mode":
-            self._apply_force_mode(*args)
+            self._apply_force_mode(*args[:4])  # args[4], the type, was checked when called
         elif name == "speed_l":
             twist, accel, duration = args
             self._mode, self._target, self._accel = _Mode.SPEED, twist, accel
@@ -581,7 +581,6 @@ class TwinRobot:
         axes: tuple[float, ...],
         command: FloatArray,
         bounds: FloatArray,
-        force_type: int,
     ) -> None:
         R_task = frames.rotvec_to_matrix(pose[3:])
         held = self._held_axes.get(axes)
